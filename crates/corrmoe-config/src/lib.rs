@@ -1,0 +1,63 @@
+//! corrmoe-config: the typed experiment schema, layered loading, validation with errors that
+//! name the file and the key, and sweep expansion.
+//!
+//! Defaults are the paper's settings, so an empty file is the paper configuration.
+//! Loading order (later wins): the file, `CORRMOE_<SECTION>__<KEY>` environment variables,
+//! `--set key=value` strings, a sweep member's overrides (see [`Loader`]).
+//! Relative paths (`run.dir`, `data.*`) are relative to the process's current directory, as
+//! in PyTorch scripts, not to the experiment file.
+
+mod device;
+mod error;
+mod load;
+mod schema;
+mod sweep;
+mod validate;
+
+pub use device::DeviceSpec;
+pub use error::ConfigError;
+pub use load::{ENV_PREFIX, Loader};
+pub use schema::{
+    DataConfig, DataSource, DistConfig, EvalConfig, Experiment, Gate, ModelConfig, PmixConfig,
+    RunConfig, SELECT_METRICS, SweepConfig, SyntheticConfig, TrainConfig,
+};
+pub use sweep::SweepMember;
+pub use validate::Split;
+
+/// The dotted keys (`model.experts`, `model.pmix.alpha`, ...) whose values differ, sorted;
+/// empty if the two describe the same network. Used to refuse a resume that changes it.
+pub fn model_diff(a: &ModelConfig, b: &ModelConfig) -> Vec<String> {
+    fn flat(
+        prefix: String,
+        v: figment::value::Value,
+        out: &mut Vec<(String, figment::value::Value)>,
+    ) {
+        match v {
+            figment::value::Value::Dict(_, d) => {
+                for (k, v) in d {
+                    flat(format!("{prefix}.{k}"), v, out);
+                }
+            }
+            v => out.push((prefix, v)),
+        }
+    }
+    let leaves = |m: &ModelConfig| {
+        let mut out = Vec::new();
+        let v = figment::value::Value::serialize(m).expect("a ModelConfig serialises");
+        flat("model".into(), v, &mut out);
+        out
+    };
+    let (la, lb) = (leaves(a), leaves(b));
+    let mut keys: Vec<String> = la
+        .iter()
+        .filter(|(k, v)| lb.iter().find(|(kb, _)| kb == k).map(|(_, vb)| vb) != Some(v))
+        .map(|(k, _)| k.clone())
+        .collect();
+    keys.extend(
+        lb.iter()
+            .filter(|(k, _)| !la.iter().any(|(ka, _)| ka == k))
+            .map(|(k, _)| k.clone()),
+    );
+    keys.sort();
+    keys
+}

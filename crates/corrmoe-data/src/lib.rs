@@ -1,0 +1,20 @@
+//! Two-view correspondence data for CorrMoE: the OANet/CLNet HDF5 dumps, a synthetic generator
+//! in the same form, and a sharded, resumable, prefetching batch loader yielding plain `f32`
+//! arrays (this crate knows nothing of the model or its tensor library).
+
+pub mod dump;
+mod error;
+pub mod loader;
+mod pair;
+mod prefetch;
+mod rng;
+pub mod shard;
+mod source;
+pub mod synthetic;
+
+pub use dump::{Dump, write_dump};
+pub use error::{DataError, Result};
+pub use loader::{Batch, EvalItem, EvalPairs, Loader, LoaderConfig, LoaderState, VIRTUAL_POINTS};
+pub use pair::{INLIER_THRESHOLD, Pair};
+pub use source::{MEMORY_LABEL, Source};
+pub use synthetic::{Generated, SyntheticParams};

@@ -1,0 +1,115 @@
+//! One two-view problem as the dumps store it.
+
+use std::path::Path;
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::error::{DataError, Result};
+
+/// `ys` below this is an inlier (OANet/CLNet `obj_geod_th`).
+pub const INLIER_THRESHOLD: f32 = 1e-4;
+
+/// One image pair: putative correspondences in normalised coordinates and the GT pose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pair {
+    /// `[x1, y1, x2, y2]` per correspondence, normalised by `K⁻¹`.
+    pub xs: Vec<[f32; 4]>,
+    /// GT symmetric epipolar distance per correspondence (label source: inlier iff `< 1e-4`).
+    pub ys: Vec<f32>,
+    /// GT rotation, `x_cam2 = R x_cam1 + t`, row-major.
+    pub r: [[f32; 3]; 3],
+    /// GT translation, unit norm.
+    pub t: [f32; 3],
+    /// Scene (sequence) name, where the source records one.
+    pub scene: Option<String>,
+    /// Pair name (`"image1 image2"` in the real dumps), where the source records one.
+    pub name: Option<String>,
+}
+
+impl Pair {
+    /// Number of correspondences `N`.
+    pub fn len(&self) -> usize {
+        self.xs.len()
+    }
+
+    /// True when the pair holds no correspondences.
+    pub fn is_empty(&self) -> bool {
+        self.xs.is_empty()
+    }
+
+    /// Fraction of correspondences with `ys < INLIER_THRESHOLD`.
+    pub fn inlier_ratio(&self) -> f64 {
+        if self.ys.is_empty() {
+            return 0.0;
+        }
+        let inliers = self.ys.iter().filter(|&&y| y < INLIER_THRESHOLD).count();
+        inliers as f64 / self.ys.len() as f64
+    }
+
+    /// Rotation in f64 for the geometry crate.
+    pub fn rotation(&self) -> Matrix3<f64> {
+        Matrix3::from_fn(|i, j| f64::from(self.r[i][j]))
+    }
+
+    /// Translation in f64 for the geometry crate.
+    pub fn translation(&self) -> Vector3<f64> {
+        Vector3::from_fn(|i, _| f64::from(self.t[i]))
+    }
+
+    /// Unnormalised GT essential matrix `[t]x R` (the labelling convention of the dumps).
+    pub fn essential(&self) -> Matrix3<f64> {
+        corrmoe_geometry::essential_from_pose(&self.rotation(), &self.translation())
+    }
+
+    /// Checks what every consumer relies on: `ys` matches `xs`, all values finite, `N >= min`.
+    /// `file` only labels the error.
+    pub(crate) fn check(&self, file: &Path, pair: usize, min_points: usize) -> Result<()> {
+        if self.ys.len() != self.xs.len() {
+            return Err(DataError::InvalidPair {
+                file: file.to_path_buf(),
+                pair,
+                reason: format!(
+                    "{} correspondences in xs but {} labels in ys",
+                    self.xs.len(),
+                    self.ys.len()
+                ),
+            });
+        }
+        check_finite(file, pair, "xs", self.xs.iter().flatten().copied())?;
+        check_finite(file, pair, "ys", self.ys.iter().copied())?;
+        check_finite(file, pair, "Rs", self.r.iter().flatten().copied())?;
+        check_finite(file, pair, "ts", self.t.iter().copied())?;
+        check_min(file, pair, self.len(), min_points)
+    }
+}
+
+pub(crate) fn check_finite(
+    file: &Path,
+    pair: usize,
+    group: &'static str,
+    values: impl IntoIterator<Item = f32>,
+) -> Result<()> {
+    match values.into_iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        None => Ok(()),
+        Some((element, value)) => Err(DataError::NonFinite {
+            file: file.to_path_buf(),
+            pair,
+            group,
+            element,
+            value,
+        }),
+    }
+}
+
+pub(crate) fn check_min(file: &Path, pair: usize, n: usize, min: usize) -> Result<()> {
+    if n < min {
+        Err(DataError::TooFewPoints {
+            file: file.to_path_buf(),
+            pair,
+            n,
+            min,
+        })
+    } else {
+        Ok(())
+    }
+}

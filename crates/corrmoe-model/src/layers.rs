@@ -1,0 +1,167 @@
+//! Channels-last building blocks shared by every part of the network: batch norm, instance norm,
+//! the CLNet ResBlock and the PointCN body (spec 2.1).
+
+use burn::module::{Module, Param, RunningState};
+use burn::nn::{Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::{gelu, relu};
+
+/// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
+pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
+    LinearConfig::new(cin, cout).init(device)
+}
+
+/// Instance norm without affine parameters over the point axis of `[B, L, C]`: each (sample,
+/// channel) is normalised over its `L` entries with the biased variance, as `InstanceNorm2d`.
+pub fn instance_norm(x: Tensor<3>, eps: f64) -> Tensor<3> {
+    let (var, mean) = x.clone().var_mean_bias(1);
+    (x - mean) / (var + eps).sqrt()
+}
+
+/// Batch norm over every axis but the last (channels-last `BatchNorm2d`).
+///
+/// Training statistics are used when the tensors carry autodiff (a training forward), the running
+/// estimates otherwise (a model turned into its `valid()` copy). The running variance uses the
+/// unbiased estimate, as PyTorch does, so weights move between the two without drift.
+#[derive(Module, Debug)]
+pub struct BatchNorm {
+    pub gamma: Param<Tensor<1>>,
+    pub beta: Param<Tensor<1>>,
+    pub running_mean: RunningState<Tensor<1>>,
+    pub running_var: RunningState<Tensor<1>>,
+    pub eps: f64,
+    pub momentum: f64,
+}
+
+impl BatchNorm {
+    pub fn new(channels: usize, device: &Device) -> Self {
+        Self {
+            gamma: Param::from_tensor(Tensor::ones([channels], device)),
+            beta: Param::from_tensor(Tensor::zeros([channels], device)),
+            running_mean: RunningState::new(Tensor::zeros([channels], device)),
+            running_var: RunningState::new(Tensor::ones([channels], device)),
+            eps: 1e-5,
+            momentum: 0.1,
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dims = x.dims();
+        let c = dims[D - 1];
+        let rows = x.shape().num_elements() / c;
+        let flat: Tensor<2> = x.reshape([rows, c]);
+        let device = flat.device();
+        let (mean, var) = if device.is_autodiff() {
+            let (var, mean) = flat.clone().var_mean_bias(0);
+            let unbiased = var.clone().detach() * (rows as f64 / (rows.max(2) - 1) as f64);
+            let m = self.momentum;
+            let rm = self.running_mean.value_sync().to_device(&device);
+            let rv = self.running_var.value_sync().to_device(&device);
+            self.running_mean
+                .update((rm * (1.0 - m) + mean.clone().detach().squeeze_dim(0) * m).detach());
+            self.running_var
+                .update((rv * (1.0 - m) + unbiased.squeeze_dim(0) * m).detach());
+            (mean, var)
+        } else {
+            let mean = self
+                .running_mean
+                .value()
+                .to_device(&device)
+                .unsqueeze_dim(0);
+            let var = self.running_var.value().to_device(&device).unsqueeze_dim(0);
+            (mean, var)
+        };
+        let y = (flat - mean) / (var + self.eps).sqrt() * self.gamma.val().unsqueeze_dim(0)
+            + self.beta.val().unsqueeze_dim(0);
+        y.reshape(dims)
+    }
+}
+
+/// CLNet's post-activation residual unit: `relu(left(x) + short(x))`, left = Linear, IN(1e-5),
+/// BN, ReLU, Linear, IN, BN; the projection shortcut exists only where the width changes.
+#[derive(Module, Debug)]
+pub struct ResBlock {
+    pub fc1: Linear,
+    pub bn1: BatchNorm,
+    pub fc2: Linear,
+    pub bn2: BatchNorm,
+    pub shortcut: Option<Linear>,
+}
+
+impl ResBlock {
+    pub fn new(cin: usize, cout: usize, device: &Device) -> Self {
+        Self {
+            fc1: linear(cin, cout, device),
+            bn1: BatchNorm::new(cout, device),
+            fc2: linear(cout, cout, device),
+            bn2: BatchNorm::new(cout, device),
+            shortcut: (cin != cout).then(|| linear(cin, cout, device)),
+        }
+    }
+
+    /// `x: [B, L, Cin]` -> `[B, L, Cout]`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let h = self
+            .bn1
+            .forward(instance_norm(self.fc1.forward(x.clone()), 1e-5));
+        let h = self
+            .bn2
+            .forward(instance_norm(self.fc2.forward(relu(h)), 1e-5));
+        let short = match &self.shortcut {
+            Some(fc) => fc.forward(x),
+            None => x,
+        };
+        relu(h + short)
+    }
+}
+
+/// The PointCN body of the attention block (OANet pre-activation pattern with GELU, IN 1e-3),
+/// without shortcut: the attention block adds its own residual.
+#[derive(Module, Debug)]
+pub struct PointCn {
+    pub bn1: BatchNorm,
+    pub fc1: Linear,
+    pub bn2: BatchNorm,
+    pub fc2: Linear,
+}
+
+impl PointCn {
+    pub fn new(c: usize, device: &Device) -> Self {
+        Self {
+            bn1: BatchNorm::new(c, device),
+            fc1: linear(c, c, device),
+            bn2: BatchNorm::new(c, device),
+            fc2: linear(c, c, device),
+        }
+    }
+
+    /// `x: [B, L, C]` with the instance norm over all `L` entries.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let h = self
+            .fc1
+            .forward(gelu(self.bn1.forward(instance_norm(x, 1e-3))));
+        self.fc2
+            .forward(gelu(self.bn2.forward(instance_norm(h, 1e-3))))
+    }
+}
+
+/// `IN(1e-3) -> BN -> ReLU -> Linear`: the pre-activation projection of the order-aware blocks.
+#[derive(Module, Debug)]
+pub struct PreActLinear {
+    pub bn: BatchNorm,
+    pub fc: Linear,
+}
+
+impl PreActLinear {
+    pub fn new(cin: usize, cout: usize, device: &Device) -> Self {
+        Self {
+            bn: BatchNorm::new(cin, device),
+            fc: linear(cin, cout, device),
+        }
+    }
+
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc
+            .forward(relu(self.bn.forward(instance_norm(x, 1e-3))))
+    }
+}

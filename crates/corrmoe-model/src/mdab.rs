@@ -1,0 +1,129 @@
+//! The explicit branch's multi-dimensional attention block (VSFormer's GAB, spec 2.5) and the
+//! annular convolution that collapses the neighbour axis (spec 2.4).
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::prelude::*;
+use burn::tensor::activation::{gelu, sigmoid};
+
+use crate::layers::{BatchNorm, PointCn, instance_norm, linear};
+
+/// `Linear -> BN -> GELU -> Linear -> BN`: the gate MLP of the three attentions.
+#[derive(Module, Debug)]
+pub struct GateMlp {
+    pub fc1: Linear,
+    pub bn1: BatchNorm,
+    pub fc2: Linear,
+    pub bn2: BatchNorm,
+}
+
+impl GateMlp {
+    pub fn new(c: usize, hidden: usize, device: &Device) -> Self {
+        Self {
+            fc1: linear(c, hidden, device),
+            bn1: BatchNorm::new(hidden, device),
+            fc2: linear(hidden, c, device),
+            bn2: BatchNorm::new(c, device),
+        }
+    }
+
+    /// The sigmoid gate of a squeezed descriptor (channels last).
+    pub fn gate<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let h = gelu(self.bn1.forward(self.fc1.forward(x)));
+        sigmoid(self.bn2.forward(self.fc2.forward(h)))
+    }
+}
+
+/// Spatial attention over the `k` neighbour slots, then neighbour attention (squeeze the points)
+/// and channel attention (squeeze the neighbours), each on a PointCN with the block input as
+/// residual (VSFormer's code, [CHOICE] 7).
+#[derive(Module, Debug)]
+pub struct Mdab {
+    pub embed: Linear,
+    pub embed_bn: BatchNorm,
+    pub spatial: GateMlp,
+    pub pcn1: PointCn,
+    pub neighbour: GateMlp,
+    pub pcn2: PointCn,
+    pub channel: GateMlp,
+}
+
+impl Mdab {
+    pub fn new(c: usize, k: usize, device: &Device) -> Self {
+        Self {
+            embed: linear(2 * c, c, device),
+            embed_bn: BatchNorm::new(c, device),
+            spatial: GateMlp::new(k, 3, device),
+            pcn1: PointCn::new(c, device),
+            neighbour: GateMlp::new(c, c / 4, device),
+            pcn2: PointCn::new(c, device),
+            channel: GateMlp::new(c, c / 4, device),
+        }
+    }
+
+    /// `e: [B, N, k, 2C] -> [B, N, k, C]`.
+    pub fn forward(&self, e: Tensor<4>) -> Tensor<4> {
+        let [b, n, k, _] = e.dims();
+        let pcn = |m: &PointCn, g: Tensor<4>| -> Tensor<4> {
+            let c = g.dims()[3];
+            m.forward(g.reshape([b, n * k, c])).reshape([b, n, k, c])
+        };
+        let g = self.embed.forward(e);
+        let c = g.dims()[3];
+        let g: Tensor<4> = self
+            .embed_bn
+            .forward(instance_norm(g.reshape([b, n * k, c]), 1e-5))
+            .reshape([b, n, k, c]);
+        // spatial: squeeze channels, MLP across the k slots
+        let s = (g.clone().mean_dim(3) + g.clone().max_dim(3)).reshape([b, n, k]);
+        let a: Tensor<4> = self.spatial.gate(s).reshape([b, n, k, 1]);
+        let g = g.clone() * a + g;
+        // neighbour attention: squeeze the points
+        let p = pcn(&self.pcn1, g.clone());
+        let a = self
+            .neighbour
+            .gate(p.clone().mean_dim(1) + p.clone().max_dim(1));
+        let g = p * a + g;
+        // channel attention: squeeze the neighbours
+        let p = pcn(&self.pcn2, g.clone());
+        let a = self
+            .channel
+            .gate(p.clone().mean_dim(2) + p.clone().max_dim(2));
+        p * a + g
+    }
+}
+
+/// Two convolutions along the sorted neighbour axis: kernel 3 stride 3 (rings of three
+/// neighbours), then one over the `k/3` rings. As linear maps over concatenated slots.
+#[derive(Module, Debug)]
+pub struct AnnularConv {
+    pub ring: Linear,
+    pub ring_bn: BatchNorm,
+    pub merge: Linear,
+    pub merge_bn: BatchNorm,
+}
+
+impl AnnularConv {
+    pub fn new(c: usize, k: usize, device: &Device) -> Self {
+        assert!(k % 3 == 0, "annular convolution needs k divisible by 3");
+        Self {
+            ring: linear(3 * c, c, device),
+            ring_bn: BatchNorm::new(c, device),
+            merge: linear(k / 3 * c, c, device),
+            merge_bn: BatchNorm::new(c, device),
+        }
+    }
+
+    /// `[B, N, k, C] -> [B, N, C]`.
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
+        let [b, n, k, c] = x.dims();
+        let rings = gelu(
+            self.ring_bn
+                .forward(self.ring.forward(x.reshape([b, n, k / 3, 3 * c]))),
+        );
+        gelu(
+            self.merge_bn
+                .forward(self.merge.forward(rings.reshape([b, n, k / 3 * c]))),
+        )
+    }
+}

@@ -1,0 +1,129 @@
+//! The mixture-of-experts layer with per-token top-k routing (spec 2.8) and the Bi-Fusion MoE
+//! block that stacks it after flow attention (spec 2.9).
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::prelude::*;
+use burn::tensor::IndexingUpdateOp;
+use burn::tensor::activation::{gelu, softmax};
+
+use crate::flow_attention::FlowAttention;
+use crate::layers::linear;
+use corrmoe_config::{Gate, ModelConfig};
+
+/// A position-wise FFN `D -> mult*D -> D` with GELU ([CHOICE] 16).
+#[derive(Module, Debug)]
+pub struct Expert {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl Expert {
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.fc2.forward(gelu(self.fc1.forward(x)))
+    }
+}
+
+/// Router `Linear(D -> D/div) -> GELU -> Linear(-> E)` and `E` experts.
+///
+/// `Gate::Paper`: softmax over the selected logits only (the paper's masked softmax; with top-1
+/// the weight is exactly 1 and the router gets no gradient). `Gate::Switch`: the selected entries
+/// of the softmax over all logits, not renormalised, which trains the router.
+#[derive(Module, Debug)]
+pub struct Moe {
+    pub router1: Linear,
+    pub router2: Linear,
+    pub experts: Vec<Expert>,
+    pub top_k: usize,
+    pub switch_gate: bool,
+}
+
+/// What the router decided, for the caller's statistics.
+pub struct Routing {
+    /// Selected experts `[B, N, k]`.
+    pub selected: Tensor<3, Int>,
+}
+
+impl Moe {
+    pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
+        let d = cfg.width;
+        Self {
+            router1: linear(d, d / cfg.router_div, device),
+            router2: linear(d / cfg.router_div, cfg.experts, device),
+            experts: (0..cfg.experts)
+                .map(|_| Expert {
+                    fc1: linear(d, cfg.expert_mult * d, device),
+                    fc2: linear(cfg.expert_mult * d, d, device),
+                })
+                .collect(),
+            top_k: cfg.top_k,
+            switch_gate: cfg.gate == Gate::Switch,
+        }
+    }
+
+    /// Router logits `[B, N, E]`.
+    pub fn logits(&self, x: Tensor<3>) -> Tensor<3> {
+        self.router2.forward(gelu(self.router1.forward(x)))
+    }
+
+    /// Per-expert combination weights `[B, N, E]` (zero for unselected experts).
+    pub fn weights(&self, z: Tensor<3>) -> (Tensor<3>, Routing) {
+        let (top, selected) = z.clone().topk_with_indices(self.top_k, 2);
+        let w = if self.switch_gate {
+            softmax(z.clone(), 2).gather(2, selected.clone())
+        } else {
+            softmax(top, 2)
+        };
+        let full = z
+            .zeros_like()
+            .scatter(2, selected.clone(), w, IndexingUpdateOp::Add);
+        (full, Routing { selected })
+    }
+
+    /// `[B, N, D] -> [B, N, D]`; every expert runs densely and the weights select (numerically
+    /// identical to sparse dispatch).
+    pub fn forward(&self, x: Tensor<3>) -> (Tensor<3>, Routing) {
+        let (w, routing) = self.weights(self.logits(x.clone()));
+        let [b, n, e] = w.dims();
+        let y = self
+            .experts
+            .iter()
+            .enumerate()
+            .map(|(i, ex)| ex.forward(x.clone()) * w.clone().slice([0..b, 0..n, i..i + 1]))
+            .reduce(|a, c| a + c)
+            .expect("at least one expert");
+        debug_assert_eq!(e, self.experts.len());
+        (y, routing)
+    }
+}
+
+/// `T = LN(T + FlowAttn(T)); T = LN(T + MoE(T))` (post-norm, [CHOICE] 14).
+#[derive(Module, Debug)]
+pub struct BiFusion {
+    pub attn: FlowAttention,
+    pub norm1: LayerNorm,
+    pub moe: Moe,
+    pub norm2: LayerNorm,
+}
+
+impl BiFusion {
+    pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
+        let ln = || {
+            LayerNormConfig::new(cfg.width)
+                .with_epsilon(cfg.ln_eps)
+                .init(device)
+        };
+        Self {
+            attn: FlowAttention::new(cfg.width, cfg.heads, cfg.flow_eps, device),
+            norm1: ln(),
+            moe: Moe::new(cfg, device),
+            norm2: ln(),
+        }
+    }
+
+    pub fn forward(&self, t: Tensor<3>) -> (Tensor<3>, Routing) {
+        let t = self.norm1.forward(t.clone() + self.attn.forward(t));
+        let (m, routing) = self.moe.forward(t.clone());
+        (self.norm2.forward(t + m), routing)
+    }
+}

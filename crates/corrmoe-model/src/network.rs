@@ -1,0 +1,138 @@
+//! The two pruning stages, the solver and full-size verification (spec 2.11, 3).
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::tensor::activation::{relu, tanh};
+
+use crate::eight_point::{episym, weighted_eight_point};
+use crate::pmix::{PmixNoise, SITES_PER_STAGE};
+use crate::stage::PruningStage;
+use corrmoe_config::ModelConfig;
+
+#[derive(Module, Debug)]
+pub struct CorrMoe {
+    pub stage1: PruningStage,
+    pub stage2: PruningStage,
+    pub prune_ratio: f64,
+}
+
+/// Everything the losses and metrics need from one forward pass.
+pub struct Output {
+    /// The five supervised logit vectors: stage 1 `w0, w1` `[B, N]`, stage 2 `w0', w1'`
+    /// `[B, N/2]`, the head's inlier logit `[B, N/4]`.
+    pub logits: Vec<Tensor<2>>,
+    /// The GT epipolar distances of the same correspondences as each logit vector (if given).
+    pub labels: Option<Vec<Tensor<2>>>,
+    /// Estimated essential matrices `[B, 9]`, unit norm.
+    pub e_hat: Tensor<2>,
+    /// Symmetric epipolar distance of all `N` input correspondences under `e_hat` `[B, N]`.
+    pub y_hat: Tensor<2>,
+    /// The head's two channels `[B, N/4, 2]` (inlier logit, solver log-weight).
+    pub w2: Tensor<3>,
+    /// Indices kept by stage 1 `[B, N/2]` (into the input) and stage 2 `[B, N/4]` (into stage 1's).
+    pub kept: [Tensor<2, Int>; 2],
+    /// Selected experts of every Bi-Fusion layer, stage 1 then stage 2, `[B, n, top_k]` each.
+    pub routing: Vec<Tensor<3, Int>>,
+}
+
+/// Whether a module path's leaf names a batch-norm running statistic (state, not a parameter).
+pub fn is_running_stat(leaf: &str) -> bool {
+    leaf == "running_mean" || leaf == "running_var"
+}
+
+/// Rows of `x: [B, N, C]` at `idx: [B, n]`.
+fn gather_rows(x: Tensor<3>, idx: Tensor<2, Int>) -> Tensor<3> {
+    let [b, n] = idx.dims();
+    let c = x.dims()[2];
+    x.gather(1, idx.reshape([b, n, 1]).expand([b, n, c]))
+}
+
+/// The `keep` highest-scoring indices of `scores: [B, N]`, best first.
+fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
+    let b = scores.dims()[0];
+    let (_, order) = scores.detach().sort_descending_with_indices(1);
+    order.slice([0..b, 0..keep])
+}
+
+impl CorrMoe {
+    pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
+        Self {
+            stage1: PruningStage::new(cfg, 4, cfg.k[0], false, device),
+            stage2: PruningStage::new(cfg, 6, cfg.k[1], true, device),
+            prune_ratio: cfg.prune_ratio,
+        }
+    }
+
+    /// Trainable parameters (batch-norm running statistics are state, not parameters); the
+    /// number the spec's arithmetic (section 8) gives.
+    pub fn parameter_count(&self) -> usize {
+        struct Count(Vec<String>, usize);
+        impl ModuleVisitor for Count {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.0.push(name.to_string());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.0.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if !is_running_stat(self.0.last().map_or("", String::as_str)) {
+                    self.1 += param.shape().num_elements();
+                }
+            }
+        }
+        let mut count = Count(Vec::new(), 0);
+        self.visit(&mut count);
+        count.1
+    }
+
+    /// Points kept by one pruning step of `n` points (`floor(n * ratio)`, as the peers).
+    pub fn kept(&self, n: usize) -> usize {
+        (n as f64 * self.prune_ratio) as usize
+    }
+
+    /// `xs: [B, N, 4]` normalised correspondences; `ys: [B, N]` their GT epipolar distances (for
+    /// the labels of the pruned sets); `pmix`: this step's PMix draws (`PmixNoise::off()` in
+    /// evaluation).
+    pub fn forward(&self, xs: Tensor<3>, ys: Option<Tensor<2>>, pmix: &PmixNoise) -> Output {
+        let [b, n, _] = xs.dims();
+        let (n1, n2) = (self.kept(n), self.kept(self.kept(n)));
+        let (p1, p2) = pmix.sites.split_at(SITES_PER_STAGE);
+
+        let s1 = self.stage1.forward(xs.clone(), p1);
+        let idx1 = top_indices(s1.w1.clone(), n1);
+        let x1 = gather_rows(xs.clone(), idx1.clone());
+        let side = |w: Tensor<2>| relu(tanh(w.detach().gather(1, idx1.clone()))).unsqueeze_dim(2);
+        let x_in2 = Tensor::cat(
+            vec![x1.clone(), side(s1.w0.clone()), side(s1.w1.clone())],
+            2,
+        );
+
+        let s2 = self.stage2.forward(x_in2.detach(), p2);
+        let idx2 = top_indices(s2.w1.clone(), n2);
+        let x2 = gather_rows(x1, idx2.clone());
+        let w2 = self.stage2.solver_logits(gather_rows(s2.h, idx2.clone()));
+        let e_hat = weighted_eight_point(x2, w2.clone());
+        let y_hat = episym(
+            xs.clone().slice([0..b, 0..n, 0..2]),
+            xs.slice([0..b, 0..n, 2..4]),
+            e_hat.clone().detach(),
+        );
+        let labels = ys.map(|ys| {
+            let y1 = ys.clone().gather(1, idx1.clone());
+            let y2 = y1.clone().gather(1, idx2.clone());
+            vec![ys.clone(), ys, y1.clone(), y1, y2]
+        });
+        let inlier_logit: Tensor<2> = w2.clone().slice([0..b, 0..n2, 0..1]).reshape([b, n2]);
+        let mut routing = s1.routing;
+        routing.extend(s2.routing);
+        Output {
+            logits: vec![s1.w0, s1.w1, s2.w0, s2.w1, inlier_logit],
+            labels,
+            e_hat,
+            y_hat,
+            w2,
+            kept: [idx1, idx2],
+            routing,
+        }
+    }
+}

@@ -1,0 +1,121 @@
+//! One pruning module ("stage", spec 2.0): stem, PMix, implicit and explicit branches,
+//! Bi-Fusion MoE stack and the prediction layer.
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+
+use crate::knn::graph_edges;
+use crate::layers::{BatchNorm, ResBlock, linear};
+use crate::mdab::{AnnularConv, Mdab};
+use crate::moe::BiFusion;
+use crate::order_aware::OrderAware;
+use crate::pmix::{PmixDraw, SITES_PER_STAGE, mix};
+use corrmoe_config::ModelConfig;
+
+/// Stage 2's extra head on the kept points: `ResBlock(C) -> Linear(C -> 2)` (inlier logit and
+/// solver log-weight).
+#[derive(Module, Debug)]
+pub struct SolverHead {
+    pub block: ResBlock,
+    pub out: Linear,
+}
+
+#[derive(Module, Debug)]
+pub struct PruningStage {
+    pub stem: Linear,
+    pub stem_bn: BatchNorm,
+    pub stem_blocks: Vec<ResBlock>,
+    pub implicit: OrderAware,
+    pub mdab: Mdab,
+    pub annular: AnnularConv,
+    /// Only where the Bi-Fusion width differs from 2C (the compact variant).
+    pub reduce: Option<ResBlock>,
+    pub linear0: Linear,
+    pub fusion: Vec<BiFusion>,
+    pub pred: ResBlock,
+    pub linear1: Linear,
+    pub head: Option<SolverHead>,
+    pub k: usize,
+    pub pmix_eps: f64,
+}
+
+/// What a stage computes for its `N` input points.
+pub struct StageFeatures {
+    /// Auxiliary logits `[B, N]`.
+    pub w0: Tensor<2>,
+    /// Main logits `[B, N]`, which drive pruning.
+    pub w1: Tensor<2>,
+    /// Prediction features `[B, N, C]`.
+    pub h: Tensor<3>,
+    /// Selected experts `[B, N, top_k]` of every Bi-Fusion layer.
+    pub routing: Vec<Tensor<3, Int>>,
+}
+
+impl PruningStage {
+    pub fn new(cfg: &ModelConfig, cin: usize, k: usize, head: bool, device: &Device) -> Self {
+        let (c, d) = (cfg.channels, cfg.width);
+        Self {
+            stem: linear(cin, c, device),
+            stem_bn: BatchNorm::new(c, device),
+            stem_blocks: (0..cfg.stem_resblocks)
+                .map(|_| ResBlock::new(c, c, device))
+                .collect(),
+            implicit: OrderAware::new(c, cfg.clusters, cfg.oa_filters, device),
+            mdab: Mdab::new(c, k, device),
+            annular: AnnularConv::new(c, k, device),
+            reduce: (d != 2 * c).then(|| ResBlock::new(2 * c, d, device)),
+            linear0: linear(d, 1, device),
+            fusion: (0..cfg.stack_depth)
+                .map(|_| BiFusion::new(cfg, device))
+                .collect(),
+            pred: ResBlock::new(d, c, device),
+            linear1: linear(c, 1, device),
+            head: head.then(|| SolverHead {
+                block: ResBlock::new(c, c, device),
+                out: linear(c, 2, device),
+            }),
+            k,
+            pmix_eps: cfg.pmix.eps,
+        }
+    }
+
+    /// `x: [B, N, Cin]`; `pmix`: this stage's three PMix draws.
+    pub fn forward(&self, x: Tensor<3>, pmix: &[Option<PmixDraw>]) -> StageFeatures {
+        assert_eq!(pmix.len(), SITES_PER_STAGE);
+        let [b, n, _] = x.dims();
+        let eps = self.pmix_eps;
+        let f = relu(self.stem_bn.forward(self.stem.forward(x)));
+        let f = self.stem_blocks.iter().fold(f, |f, blk| blk.forward(f));
+        let fm = mix(f, pmix[0].as_ref(), eps);
+        let fi = mix(self.implicit.forward(fm.clone()), pmix[1].as_ref(), eps);
+        let ge = self
+            .annular
+            .forward(self.mdab.forward(graph_edges(fm, self.k)));
+        let ge = mix(ge, pmix[2].as_ref(), eps);
+        let mut t = Tensor::cat(vec![fi, ge], 2); // [B,N,2C]
+        if let Some(reduce) = &self.reduce {
+            t = reduce.forward(t);
+        }
+        let w0 = self.linear0.forward(t.clone()).reshape([b, n]);
+        let mut routing = Vec::with_capacity(self.fusion.len());
+        for layer in &self.fusion {
+            let (next, r) = layer.forward(t);
+            t = next;
+            routing.push(r.selected);
+        }
+        let h = self.pred.forward(t);
+        let w1 = self.linear1.forward(h.clone()).reshape([b, n]);
+        StageFeatures { w0, w1, h, routing }
+    }
+
+    /// Stage 2's head on gathered features `[B, n, C] -> [B, n, 2]`.
+    pub fn solver_logits(&self, h: Tensor<3>) -> Tensor<3> {
+        let head = self
+            .head
+            .as_ref()
+            .expect("only the last stage has a solver head");
+        head.out.forward(head.block.forward(h))
+    }
+}

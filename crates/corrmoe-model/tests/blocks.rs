@@ -1,0 +1,237 @@
+//! Block-level checks against independent, naive evaluations of the spec's formulas.
+
+mod common;
+
+use burn::prelude::*;
+use common::*;
+use corrmoe_config::Gate;
+use corrmoe_model::flow_attention::FlowAttention;
+use corrmoe_model::knn::knn_indices;
+use corrmoe_model::moe::Moe;
+use corrmoe_model::pmix::{PmixDraw, mix};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn random(seed: u64, len: usize) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
+}
+
+#[test]
+fn knn_equals_brute_force() {
+    let device = Device::flex();
+    let (b, n, c, k) = (2, 40, 5, 9);
+    let x = random(1, b * n * c);
+    let idx: Vec<i64> = knn_indices(tensor3(&x, [b, n, c], &device), k)
+        .into_data()
+        .convert::<i64>()
+        .try_into_vec()
+        .unwrap();
+    for s in 0..b {
+        for i in 0..n {
+            let p = &x[(s * n + i) * c..(s * n + i + 1) * c];
+            let mut d: Vec<(f32, usize)> = (0..n)
+                .map(|j| {
+                    let q = &x[(s * n + j) * c..(s * n + j + 1) * c];
+                    (p.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum(), j)
+                })
+                .collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let want: Vec<i64> = d[..k].iter().map(|&(_, j)| j as i64).collect();
+            assert_eq!(
+                &idx[(s * n + i) * k..(s * n + i + 1) * k],
+                &want[..],
+                "point {i} of sample {s}"
+            );
+            assert_eq!(want[0], i as i64, "self is the nearest");
+        }
+    }
+}
+
+fn host_linear(x: &[f64], w: &[f32], bias: &[f32], cin: usize, cout: usize) -> Vec<f64> {
+    (0..cout)
+        .map(|o| bias[o] as f64 + (0..cin).map(|i| x[i] * w[i * cout + o] as f64).sum::<f64>())
+        .collect()
+}
+
+#[test]
+fn flow_attention_equals_naive_quadratic_evaluation() {
+    let device = Device::flex();
+    let (b, n, d, h, eps) = (2, 7, 8, 2, 1e-6);
+    let attn = FlowAttention::new(d, h, eps, &device);
+    let x = random(5, b * n * d);
+    let got = values(attn.forward(tensor3(&x, [b, n, d], &device)));
+
+    let w = |l: &burn::nn::Linear| {
+        (
+            values(l.weight.val()),
+            values(l.bias.as_ref().unwrap().val()),
+        )
+    };
+    let (wq, wk, wv, wo) = (w(&attn.q), w(&attn.k), w(&attn.v), w(&attn.o));
+    let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
+    let dh = d / h;
+    for s in 0..b {
+        let tok = |i: usize| {
+            x[(s * n + i) * d..(s * n + i + 1) * d]
+                .iter()
+                .map(|&v| v as f64)
+                .collect::<Vec<_>>()
+        };
+        let proj = |p: &(Vec<f32>, Vec<f32>)| {
+            (0..n)
+                .map(|i| host_linear(&tok(i), &p.0, &p.1, d, d))
+                .collect::<Vec<_>>()
+        };
+        let (q, k, v) = (proj(&wq), proj(&wk), proj(&wv));
+        let mut y = vec![vec![0.0f64; d]; n];
+        for hd in 0..h {
+            let r = hd * dh..(hd + 1) * dh;
+            let qh: Vec<Vec<f64>> = q
+                .iter()
+                .map(|t| t[r.clone()].iter().map(|&v| sig(v)).collect())
+                .collect();
+            let kh: Vec<Vec<f64>> = k
+                .iter()
+                .map(|t| t[r.clone()].iter().map(|&v| sig(v)).collect())
+                .collect();
+            let vh: Vec<Vec<f64>> = v.iter().map(|t| t[r.clone()].to_vec()).collect();
+            let sum = |m: &Vec<Vec<f64>>, wgt: &dyn Fn(usize) -> f64| {
+                (0..dh)
+                    .map(|c| (0..n).map(|j| m[j][c] * wgt(j)).sum::<f64>())
+                    .collect::<Vec<f64>>()
+            };
+            let dot = |a: &[f64], s: &[f64]| {
+                a.iter()
+                    .zip(s)
+                    .map(|(a, s)| (a + eps) * (s + eps))
+                    .sum::<f64>()
+            };
+            let ks = sum(&kh, &|_| 1.0);
+            let qs = sum(&qh, &|_| 1.0);
+            let inc: Vec<f64> = (0..n).map(|i| 1.0 / dot(&qh[i], &ks)).collect();
+            let out: Vec<f64> = (0..n).map(|j| 1.0 / dot(&kh[j], &qs)).collect();
+            let ko = sum(&kh, &|j| out[j]);
+            let qi = sum(&qh, &|i| inc[i]);
+            let cons_sink: Vec<f64> = (0..n).map(|i| dot(&qh[i], &ko)).collect();
+            let cons_src: Vec<f64> = (0..n).map(|j| dot(&kh[j], &qi).clamp(-1.0, 1.0)).collect();
+            let zmax = cons_src.iter().cloned().fold(f64::MIN, f64::max);
+            let zsum: f64 = cons_src.iter().map(|z| (z - zmax).exp()).sum();
+            let comp: Vec<f64> = cons_src
+                .iter()
+                .map(|z| (z - zmax).exp() / zsum * n as f64)
+                .collect();
+            for i in 0..n {
+                for c in 0..dh {
+                    // the N x N form: sum_j ((q_i I_i) . k_j) c_j v_j
+                    let acc: f64 = (0..n)
+                        .map(|j| {
+                            let s: f64 = (0..dh).map(|e| qh[i][e] * inc[i] * kh[j][e]).sum();
+                            s * comp[j] * vh[j][c]
+                        })
+                        .sum();
+                    y[i][hd * dh + c] = sig(cons_sink[i]) * acc;
+                }
+            }
+        }
+        for i in 0..n {
+            let want = host_linear(&y[i], &wo.0, &wo.1, d, d);
+            for c in 0..d {
+                let g = got[(s * n + i) * d + c] as f64;
+                assert!(
+                    (g - want[c]).abs() < 1e-4 * (1.0 + want[c].abs()),
+                    "token {i} ch {c}: {g} vs {}",
+                    want[c]
+                );
+            }
+        }
+    }
+}
+
+fn moe_with(top_k: usize, gate: Gate) -> Moe {
+    let cfg = corrmoe_config::ModelConfig {
+        width: 8,
+        experts: 4,
+        top_k,
+        gate,
+        router_div: 2,
+        ..Default::default()
+    };
+    Moe::new(&cfg, &Device::flex())
+}
+
+#[test]
+fn top_k_routing_picks_the_largest_logits_and_honours_k() {
+    let device = Device::flex();
+    let z = [0.1f32, 2.0, -1.0, 0.5, /**/ 3.0, 1.0, 2.5, -2.0];
+    let softmax = |v: &[f32]| {
+        let m = v.iter().cloned().fold(f32::MIN, f32::max);
+        let e: Vec<f32> = v.iter().map(|x| (x - m).exp()).collect();
+        let s: f32 = e.iter().sum();
+        e.into_iter().map(|x| x / s).collect::<Vec<_>>()
+    };
+    // paper gate, k = 1: the arg-max expert gets exactly weight 1
+    let (w, r) = moe_with(1, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device));
+    assert_eq!(values(w), vec![0., 1., 0., 0., 1., 0., 0., 0.]);
+    assert_eq!(
+        r.selected
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .unwrap(),
+        vec![1, 0]
+    );
+    // paper gate, k = 2: softmax over the two selected logits, zero elsewhere
+    let (w, _) = moe_with(2, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device));
+    let w = values(w);
+    let a = softmax(&[2.0, 0.5]);
+    let b = softmax(&[3.0, 2.5]);
+    let want = [0.0, a[0], 0.0, a[1], b[0], 0.0, b[1], 0.0];
+    for (g, e) in w.iter().zip(want) {
+        assert!((g - e).abs() < 1e-6, "{w:?}");
+    }
+    // switch gate: the selected entries of the full softmax, not renormalised
+    let (w, _) = moe_with(1, Gate::Switch).weights(tensor3(&z, [1, 2, 4], &device));
+    let w = values(w);
+    let full = softmax(&z[..4]);
+    assert!((w[1] - full[1]).abs() < 1e-6 && w[0] == 0.0 && w[2] == 0.0 && w[3] == 0.0);
+}
+
+#[test]
+fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_training() {
+    let (b, n, c) = (3, 50, 4);
+    let x = random(9, b * n * c);
+    let plain = Device::flex();
+    let draw = PmixDraw {
+        lambda: vec![0.2, 0.9, 0.5],
+        perm: vec![2, 0, 1],
+    };
+    assert_eq!(values(mix(tensor3(&x, [b, n, c], &plain), None, 1e-6)), x);
+    assert_eq!(
+        values(mix(tensor3(&x, [b, n, c], &plain), Some(&draw), 1e-6)),
+        x,
+        "identity outside training"
+    );
+
+    let train = Device::flex().autodiff();
+    let y = values(mix(tensor3(&x, [b, n, c], &train), Some(&draw), 1e-6));
+    let stats = |v: &[f32], s: usize, ch: usize| {
+        let col: Vec<f64> = (0..n).map(|i| v[(s * n + i) * c + ch] as f64).collect();
+        let mu = col.iter().sum::<f64>() / n as f64;
+        let var = col.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / (n - 1) as f64;
+        (mu, (var + 1e-6).sqrt())
+    };
+    for s in 0..b {
+        for ch in 0..c {
+            let (mu, sd) = stats(&x, s, ch);
+            let (mup, sdp) = stats(&x, draw.perm[s], ch);
+            let l = draw.lambda[s] as f64;
+            let (ymu, ysd) = stats(&y, s, ch);
+            assert!((ymu - (l * mu + (1.0 - l) * mup)).abs() < 1e-4);
+            assert!(
+                (ysd - (l * sd + (1.0 - l) * sdp)).abs() < 1e-3,
+                "sample {s} channel {ch}"
+            );
+        }
+    }
+}

@@ -1,0 +1,139 @@
+//! Whole-network checks: shapes of both stages and gradients reaching every parameter.
+
+mod common;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::tensor::Gradients;
+use common::*;
+use corrmoe_config::Gate;
+use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
+use rand::SeedableRng;
+
+#[test]
+fn output_shapes_of_both_stages() {
+    let device = Device::flex();
+    let cfg = tiny_config();
+    let model = CorrMoe::new(&cfg, &device);
+    let data = two_view(1, 2, 64, 0.5, 1e-3);
+    let xs = tensor3(&data.xs, [2, 64, 4], &device);
+    let ys = tensor2(&data.ys, [2, 64], &device);
+    let out = model.forward(xs, Some(ys), &PmixNoise::off());
+    let dims: Vec<[usize; 2]> = out.logits.iter().map(|l| l.dims()).collect();
+    assert_eq!(dims, vec![[2, 64], [2, 64], [2, 32], [2, 32], [2, 16]]);
+    let labels: Vec<[usize; 2]> = out.labels.unwrap().iter().map(|l| l.dims()).collect();
+    assert_eq!(labels, dims);
+    assert_eq!(out.e_hat.dims(), [2, 9]);
+    assert_eq!(out.y_hat.dims(), [2, 64]);
+    assert_eq!(out.w2.dims(), [2, 16, 2]);
+    assert_eq!(out.kept[0].dims(), [2, 32]);
+    assert_eq!(out.kept[1].dims(), [2, 16]);
+    assert_eq!(out.routing.len(), 2 * cfg.stack_depth);
+    let e = values(out.e_hat);
+    for s in 0..2 {
+        let norm: f32 = e[s * 9..s * 9 + 9].iter().map(|v| v * v).sum();
+        assert!((norm - 1.0).abs() < 1e-5, "E-hat has unit norm, got {norm}");
+    }
+}
+
+/// Records, for every float parameter, whether backward produced a non-zero gradient.
+struct GradProbe<'a> {
+    grads: &'a Gradients,
+    path: Vec<String>,
+    missing: Vec<String>,
+    seen: usize,
+}
+
+impl ModuleVisitor for GradProbe<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if corrmoe_model::network::is_running_stat(self.path.last().unwrap()) {
+            return;
+        }
+        self.seen += 1;
+        let ok = param
+            .val()
+            .grad(self.grads)
+            .map(|g| values(g.abs().sum()).first().copied().unwrap_or(0.0) > 0.0)
+            .unwrap_or(false);
+        if !ok {
+            self.missing.push(self.path.join("."));
+        }
+    }
+}
+
+fn params_without_gradient(gate: Gate, top_k: usize) -> (usize, Vec<String>) {
+    let device = Device::flex().autodiff();
+    let cfg = corrmoe_config::ModelConfig {
+        gate,
+        top_k,
+        ..tiny_config()
+    };
+    let model = CorrMoe::new(&cfg, &device);
+    let data = two_view(2, 4, 64, 0.5, 1e-3);
+    let xs = tensor3(&data.xs, [4, 64, 4], &device);
+    let ys = tensor2(&data.ys, [4, 64], &device);
+    let noise = PmixSampler { p: 1.0, alpha: 0.1 }
+        .sample(4, &mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+    let out = model.forward(xs, Some(ys), &noise);
+    let target = tensor2(
+        &[0.3, -0.2, 0.5, 0.1, 0.7, -0.4, 0.2, 0.6, 0.1],
+        [1, 9],
+        &device,
+    );
+    let geo = (out.e_hat * target).sum_dim(1).powi_scalar(2).sum();
+    let loss = out
+        .logits
+        .into_iter()
+        .map(|l| burn::tensor::activation::sigmoid(l).mean())
+        .fold(geo, |a, b| a + b);
+    let grads = loss.backward();
+    let mut probe = GradProbe {
+        grads: &grads,
+        path: vec![],
+        missing: vec![],
+        seen: 0,
+    };
+    model.visit(&mut probe);
+    (probe.seen, probe.missing)
+}
+
+#[test]
+fn every_parameter_gets_a_gradient() {
+    // top-2: every expert serves some tokens and the masked softmax over two logits trains the router
+    let (seen, missing) = params_without_gradient(Gate::Paper, 2);
+    assert!(seen > 100, "visited {seen} parameters");
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+}
+
+#[test]
+fn the_paper_top1_gate_gives_the_router_no_gradient_and_the_switch_gate_does() {
+    // top-1 masked softmax: the weight is exactly 1, so the router cannot learn (spec 2.8)
+    let (_, missing) = params_without_gradient(Gate::Paper, 1);
+    let routers = |m: &[String]| m.iter().filter(|p| p.contains(".moe.router")).count();
+    assert_eq!(routers(&missing), 4 * 2, "{missing:?}"); // router1/2 weight+bias, 2 layers
+    let (_, missing) = params_without_gradient(Gate::Switch, 1);
+    assert_eq!(routers(&missing), 0, "{missing:?}");
+    // what else may go without gradient under top-1 is an expert that no token chose
+    assert!(
+        missing.iter().all(|p| p.contains(".moe.experts.")),
+        "{missing:?}"
+    );
+}
+
+#[test]
+fn parameter_count_matches_the_spec_arithmetic() {
+    let device = Device::flex();
+    let paper = CorrMoe::new(&corrmoe_config::ModelConfig::default(), &device);
+    assert_eq!(paper.parameter_count(), 9_961_319);
+    let compact = corrmoe_config::ModelConfig {
+        width: 128,
+        ..Default::default()
+    };
+    assert_eq!(CorrMoe::new(&compact, &device).parameter_count(), 3_619_943);
+}
