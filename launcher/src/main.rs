@@ -1,1 +1,73 @@
-fn main() {}
+//! `corrmoe-launch`: train an experiment (one worker per GPU), run its sweep, evaluate, inspect,
+//! make synthetic data, benchmark.
+
+mod bench;
+mod commands;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "corrmoe-launch", version, about, args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+/// Train the experiment (or run its `[sweep]`).
+#[derive(Args, Clone, Debug, Default)]
+pub struct RunArgs {
+    /// Experiment file (TOML).
+    pub experiment: Option<PathBuf>,
+    /// Override a configuration key, e.g. `--set model.experts=4` (repeatable; after env vars).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Device: `cpu`, `cuda` or `cuda:<i>` (overrides `run.device`).
+    #[arg(long)]
+    pub device: Option<String>,
+    /// Continue the run in `run.dir` from its latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Resolved configuration and parameter count of an experiment file; iteration, epoch,
+    /// configuration and parameter digest of a checkpoint or run directory.
+    Info {
+        path: PathBuf,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Evaluate a trained model (run directory or checkpoint) or a classical baseline on a dump.
+    Eval(commands::EvalArgs),
+    /// Write a synthetic two-view set in the OANet/CLNet dump layout.
+    Synth(commands::SynthArgs),
+    /// Time forward + losses + backward + Adam (and inference) on one device; prints a table.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Info { path, set }) => commands::info(&path, &set),
+        Some(Command::Eval(args)) => commands::eval(&args),
+        Some(Command::Synth(args)) => commands::synth(&args),
+        Some(Command::Bench(args)) => bench::run(&args),
+        None => match &cli.run.experiment {
+            Some(_) => commands::train(&cli.run),
+            None => Err(anyhow::anyhow!("no experiment file given (try `corrmoe-launch --help`)")),
+        },
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,1 +1,21 @@
+//! Data parallelism for corrmoe, torchrun-style: who the ranks are ([`ranks`]), where they meet
+//! ([`rendezvous`]), and how gradients are averaged ([`collective`]; NCCL in `nccl` behind the
+//! `cuda` feature).
+//!
+//! A worker's life: [`plan_launch`] says which rank it is, [`Rendezvous::join`] meets the others
+//! at rank 0's store, and a [`Collective`] ([`Solo`], [`TcpRing`], or `Nccl`) built from the
+//! rendezvous averages the gradient buckets after every backward.
 
+pub mod collective;
+mod error;
+#[cfg(feature = "cuda")]
+pub mod nccl;
+pub mod ranks;
+pub mod rendezvous;
+
+pub use collective::{Collective, Solo, TcpRing};
+pub use error::{DistError, Secs};
+#[cfg(feature = "cuda")]
+pub use nccl::Nccl;
+pub use ranks::{LaunchFlags, LaunchPlan, Mode, Source, WorkerRank, plan_launch};
+pub use rendezvous::{Rendezvous, RendezvousConfig, StoreServer};

@@ -1,7 +1,7 @@
 //! Channels-last building blocks shared by every part of the network: batch norm, instance norm,
 //! the CLNet ResBlock and the PointCN body (spec 2.1).
 
-use burn::module::{Module, Param, RunningState};
+use burn::module::{Flag, Module, Param, RunningState};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::{gelu, relu};
@@ -20,15 +20,17 @@ pub fn instance_norm(x: Tensor<3>, eps: f64) -> Tensor<3> {
 
 /// Batch norm over every axis but the last (channels-last `BatchNorm2d`).
 ///
-/// Training statistics are used when the tensors carry autodiff (a training forward), the running
-/// estimates otherwise (a model turned into its `valid()` copy). The running variance uses the
-/// unbiased estimate, as PyTorch does, so weights move between the two without drift.
+/// Batch statistics are used in a training forward (tensors carry autodiff and the `batch_stats`
+/// flag is on), the running estimates otherwise: in a model's `valid()` copy, or when the flag is
+/// switched off so that the samples of a batch never interact (see `CorrMoe::sample_independent`).
+/// The running variance uses the unbiased estimate, as PyTorch does.
 #[derive(Module, Debug)]
 pub struct BatchNorm {
     pub gamma: Param<Tensor<1>>,
     pub beta: Param<Tensor<1>>,
     pub running_mean: RunningState<Tensor<1>>,
     pub running_var: RunningState<Tensor<1>>,
+    pub batch_stats: Param<Flag>,
     pub eps: f64,
     pub momentum: f64,
 }
@@ -40,6 +42,7 @@ impl BatchNorm {
             beta: Param::from_tensor(Tensor::zeros([channels], device)),
             running_mean: RunningState::new(Tensor::zeros([channels], device)),
             running_var: RunningState::new(Tensor::ones([channels], device)),
+            batch_stats: Param::from_bool(true),
             eps: 1e-5,
             momentum: 0.1,
         }
@@ -51,7 +54,7 @@ impl BatchNorm {
         let rows = x.shape().num_elements() / c;
         let flat: Tensor<2> = x.reshape([rows, c]);
         let device = flat.device();
-        let (mean, var) = if device.is_autodiff() {
+        let (mean, var) = if device.is_autodiff() && self.batch_stats.is_enabled() {
             let (var, mean) = flat.clone().var_mean_bias(0);
             let unbiased = var.clone().detach() * (rows as f64 / (rows.max(2) - 1) as f64);
             let m = self.momentum;

@@ -1,6 +1,6 @@
 //! The two pruning stages, the solver and full-size verification (spec 2.11, 3).
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Flag, Module, ModuleMapper, ModuleVisitor, Param};
 use burn::prelude::*;
 use burn::tensor::activation::{relu, tanh};
 
@@ -83,6 +83,19 @@ impl CorrMoe {
         let mut count = Count(Vec::new(), 0);
         self.visit(&mut count);
         count.1
+    }
+
+    /// The same network with every batch norm on its running statistics, so no sample of a
+    /// batch influences another: then any split of a global batch across workers computes the same
+    /// gradient (the data-parallel equivalence check, `train.deterministic`).
+    pub fn sample_independent(self) -> Self {
+        struct Off;
+        impl ModuleMapper for Off {
+            fn map_flag(&mut self, flag: Param<Flag>) -> Param<Flag> {
+                flag.with_value(false)
+            }
+        }
+        self.map(&mut Off)
     }
 
     /// Points kept by one pruning step of `n` points (`floor(n * ratio)`, as the peers).

@@ -1,1 +1,18 @@
+//! Training and evaluation of CorrMoE: losses, schedules, the training loop and its components
+//! (checkpoints, gradient synchronisation, logging), and the field's evaluation.
+//!
+//! The loop in [`trainer`] reads like torchtitan's: it calls components for data, parallelism,
+//! checkpointing and metrics and keeps only the order of a step.
 
+pub mod checkpoint;
+pub mod device;
+pub mod eval;
+pub mod grads;
+pub mod inspect;
+pub mod loss;
+pub mod predict;
+pub mod schedule;
+pub mod tensorboard;
+pub mod trainer;
+
+pub use trainer::{TrainOptions, TrainOutcome, train};

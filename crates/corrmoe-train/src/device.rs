@@ -1,0 +1,18 @@
+//! From the configuration's device string to a burn device.
+
+use burn::prelude::Device;
+use corrmoe_config::DeviceSpec;
+
+/// `cpu` is burn's flex backend; `cuda:i` needs a build with the `cuda` feature.
+pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
+    match spec {
+        DeviceSpec::Cpu => Ok(Device::flex()),
+        #[cfg(feature = "cuda")]
+        DeviceSpec::Cuda(i) => Ok(Device::cuda(*i)),
+        #[cfg(not(feature = "cuda"))]
+        DeviceSpec::Cuda(i) => anyhow::bail!(
+            "run.device = \"cuda:{i}\" but this corrmoe was built without CUDA support; \
+             rebuild with `--features cuda` or pass `--device cpu`"
+        ),
+    }
+}

@@ -1,0 +1,319 @@
+//! The evaluation protocol: the RANSAC baseline on the real fixture against OpenCV's numbers,
+//! a GT predictor on synthetic data, failures, errors naming the pair, and the JSON result.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use corrmoe_config::EvalConfig;
+use corrmoe_data::{Batch, EvalPairs, Source, SyntheticParams, synthetic};
+use corrmoe_geometry::{Pose, RansacParams, essential_from_pose, estimate_pose, pose_error};
+use corrmoe_train::eval::{Evaluation, Prediction, evaluate, ransac_baseline};
+use nalgebra::{Matrix3, Vector3};
+use serde_json::Value;
+
+fn shared(file: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/realpairs")
+        .join(file)
+}
+
+fn gt(b: &Batch) -> Pose {
+    Pose {
+        r: Matrix3::from_fn(|i, j| f64::from(b.rs[3 * i + j])),
+        t: Vector3::from_fn(|i, _| f64::from(b.ts[i])),
+    }
+}
+
+fn points(b: &Batch) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+    b.xs.chunks_exact(4)
+        .map(|c| {
+            (
+                [f64::from(c[0]), f64::from(c[1])],
+                [f64::from(c[2]), f64::from(c[3])],
+            )
+        })
+        .unzip()
+}
+
+/// The GT essential matrix and the distances under it.
+fn gt_predictor(b: &Batch) -> anyhow::Result<Prediction> {
+    let p = gt(b);
+    Prediction::from_essential(b, &essential_from_pose(&p.r, &p.t))
+}
+
+fn synthetic_pairs(pairs: usize, n: usize, seed: u64) -> EvalPairs {
+    let params = SyntheticParams {
+        pairs,
+        n,
+        outlier_ratio: 0.5,
+        noise_px: 1.0,
+        seed,
+    };
+    let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
+    EvalPairs::new(source, 2).unwrap()
+}
+
+fn opencv_all_auc() -> [f64; 3] {
+    let text = std::fs::read_to_string(shared("temple_ring-opencv-baseline.json")).unwrap();
+    // Python's json writes non-finite floats as bare tokens.
+    let text = text
+        .replace("-Infinity", "null")
+        .replace("Infinity", "null")
+        .replace("NaN", "null");
+    let v: Value = serde_json::from_str(&text).unwrap();
+    let auc = &v["subsets"]["all"]["auc"];
+    std::array::from_fn(|i| auc[i].as_f64().unwrap())
+}
+
+#[test]
+fn ransac_baseline_on_the_real_fixture_matches_or_beats_opencv() {
+    let data = shared("temple_ring-sift-2000-test.hdf5");
+    let cfg = EvalConfig::default();
+    let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
+    let start = Instant::now();
+    let ev = evaluate(pairs, &cfg, false, |b| ransac_baseline(b, &cfg, 0))
+        .unwrap()
+        .labelled("ransac-baseline", &data);
+    let elapsed = start.elapsed();
+    println!("{}", ev.to_table());
+    println!("40 pairs in {elapsed:.2?}");
+    let opencv = opencv_all_auc();
+    let ours = ev.direct.overall.auc;
+    println!("AUC@5/10/20: ours {ours:.2?}, OpenCV {opencv:.2?}");
+    assert_eq!(ev.direct.overall.pairs, 40);
+    assert!(ev.ransac.is_none());
+    assert!(
+        ours[2] >= opencv[2] - 3.0,
+        "AUC@20 {:.2} vs OpenCV {:.2}",
+        ours[2],
+        opencv[2]
+    );
+
+    // The baseline's pose (recover_pose on ŷ < 3e-5 under the RANSAC Ê) is the estimator's own
+    // (recover_pose on its Sampson inliers) on practically every pair.
+    let params = RansacParams {
+        threshold: cfg.ransac_threshold,
+        confidence: cfg.ransac_confidence,
+        max_iterations: cfg.ransac_max_iters,
+        seed: 0,
+        ..RansacParams::default()
+    };
+    let mut differ = 0;
+    for (item, res) in EvalPairs::new(Source::dump(&data, 5).unwrap(), 2)
+        .unwrap()
+        .zip(&ev.per_pair)
+    {
+        let b = item.unwrap().batch;
+        let (p1, p2) = points(&b);
+        let own = estimate_pose(&p1, &p2, &params).unwrap();
+        let e = pose_error(&own.pose, &gt(&b)).max();
+        if (e - res.direct.max()).abs() > 1e-6 {
+            differ += 1;
+        }
+    }
+    println!("pairs whose pose differs from the estimator's own: {differ}");
+    assert!(differ <= 2, "{differ} of 40 pairs differ");
+}
+
+#[test]
+fn gt_essential_gives_zero_pose_error_and_perfect_labels() {
+    let cfg = EvalConfig::default();
+    let ev = evaluate(synthetic_pairs(6, 400, 3), &cfg, true, gt_predictor).unwrap();
+    assert_eq!(ev.direct.overall.pairs, 6);
+    for p in &ev.per_pair {
+        assert!(p.direct.max() < 0.01, "pair {}: {:?}", p.index, p.direct);
+        let r = p.ransac.unwrap();
+        // 1 px noise: a few degrees on the weaker pairs.
+        assert!(r.max() < 5.0, "pair {}: RANSAC {r:?}", p.index);
+        // ŷ under the GT E reproduces the labels, so P = R = 1.
+        assert!(p.precision > 0.999 && p.recall > 0.999, "{p:?}");
+        assert!(p.pose_mask > 0 && p.pose_mask < p.n);
+    }
+    let o = &ev.direct.overall;
+    assert!(o.auc.iter().all(|&a| a > 99.8), "{:?}", o.auc);
+    assert!(
+        o.map.iter().all(|&a| (a - 100.0).abs() < 1e-9),
+        "{:?}",
+        o.map
+    );
+    for v in [o.precision, o.recall, o.f1, o.f1_mean] {
+        assert!(v.unwrap() > 99.9, "{o:?}");
+    }
+    let r = ev.ransac.as_ref().unwrap();
+    assert!(r.overall.auc[2] > 90.0, "{:?}", r.overall.auc);
+    // P/R belong to ŷ, not to the pose path.
+    assert_eq!(r.overall.precision, o.precision);
+    assert_eq!(ev.direct.scenes.len(), 1);
+    assert_eq!(ev.direct.scenes[0].scene, synthetic::SCENE);
+}
+
+#[test]
+fn labels_as_predictions_score_perfect_precision_recall() {
+    // A method predicting exactly the GT distances: P = R = F = 100 however E is chosen.
+    let cfg = EvalConfig::default();
+    let ev = evaluate(synthetic_pairs(3, 200, 5), &cfg, false, |b: &Batch| {
+        let mut p = gt_predictor(b)?;
+        p.y_hat = b.ys.clone();
+        Ok(p)
+    })
+    .unwrap();
+    let o = &ev.direct.overall;
+    assert!((o.precision.unwrap() - 100.0).abs() < 1e-9);
+    assert!((o.recall.unwrap() - 100.0).abs() < 1e-9);
+    assert!((o.f1.unwrap() - 100.0).abs() < 1e-9);
+}
+
+#[test]
+fn failed_predictions_count_as_infinite_errors() {
+    let cfg = EvalConfig::default();
+    let ev = evaluate(synthetic_pairs(4, 100, 7), &cfg, true, |b: &Batch| {
+        Ok(Prediction::failure(b.n))
+    })
+    .unwrap();
+    for p in &ev.per_pair {
+        assert!(p.direct.max().is_infinite() && p.ransac.unwrap().max().is_infinite());
+        assert_eq!(p.pose_mask, 0);
+        assert_eq!((p.precision, p.recall), (0.0, 0.0));
+    }
+    assert_eq!(ev.direct.overall.auc, [0.0; 3]);
+    assert_eq!(ev.ransac.unwrap().overall.map, [0.0; 3]);
+
+    // Fewer than 5 masked points: the RANSAC path fails, the direct path still runs.
+    let ev = evaluate(synthetic_pairs(2, 100, 7), &cfg, true, |b: &Batch| {
+        let mut p = gt_predictor(b)?;
+        let keep: Vec<usize> = (0..b.n).filter(|&i| b.ys[i] < 1e-6).take(4).collect();
+        for (i, y) in p.y_hat.iter_mut().enumerate() {
+            if !keep.contains(&i) {
+                *y = 1.0;
+            }
+        }
+        Ok(p)
+    })
+    .unwrap();
+    for p in &ev.per_pair {
+        assert_eq!(p.pose_mask, 4);
+        assert!(p.direct.max() < 0.01, "{p:?}");
+        assert!(p.ransac.unwrap().max().is_infinite(), "{p:?}");
+    }
+}
+
+#[test]
+fn errors_name_the_pair() {
+    let cfg = EvalConfig::default();
+    let err = evaluate(synthetic_pairs(2, 50, 1), &cfg, false, |b: &Batch| {
+        let mut p = gt_predictor(b)?;
+        p.y_hat.pop();
+        Ok(p)
+    })
+    .unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(msg.contains("evaluation pair 0 (seed1/pair0)"), "{msg}");
+    assert!(msg.contains("49 distances for 50"), "{msg}");
+
+    let err = evaluate(synthetic_pairs(3, 50, 1), &cfg, false, |b: &Batch| {
+        anyhow::ensure!(b.indices[0] != 2, "model blew up");
+        gt_predictor(b)
+    })
+    .unwrap_err();
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("predicting evaluation pair 2") && msg.contains("model blew up"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn json_has_the_required_keys_and_is_written_atomically() {
+    let cfg = EvalConfig::default();
+    let ev = evaluate(synthetic_pairs(3, 100, 9), &cfg, true, |b: &Batch| {
+        // One failure so that `null` errors are exercised.
+        if b.indices[0] == 1 {
+            Ok(Prediction::failure(b.n))
+        } else {
+            gt_predictor(b)
+        }
+    })
+    .unwrap()
+    .labelled("gt", "synthetic.hdf5");
+    let table = ev.to_table();
+    println!("{table}");
+    for s in [
+        "gt",
+        "synthetic.hdf5",
+        "AUC@5",
+        "AUC@20",
+        "mAP@10",
+        "overall",
+        "  synthetic",
+        "RANSAC",
+    ] {
+        assert!(table.contains(s), "{s:?} missing from\n{table}");
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("eval.json");
+    std::fs::write(&path, "stale").unwrap();
+    ev.write_json(&path).unwrap();
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names, ["eval.json"], "no temporary file left behind");
+
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(v["method"], "gt");
+    assert_eq!(v["data"], "synthetic.hdf5");
+    assert_eq!(v["pairs"], 3);
+    for block in [&v, &v["ransac"]] {
+        for key in ["auc", "map"] {
+            assert_eq!(block[key].as_array().unwrap().len(), 3, "{key}");
+        }
+        for key in ["precision", "recall", "f1", "f1_mean"] {
+            assert!(block[key].is_f64(), "{key}: {}", block[key]);
+        }
+        let scene = &block["scenes"][0];
+        for key in [
+            "scene",
+            "pairs",
+            "auc",
+            "map",
+            "precision",
+            "recall",
+            "f1",
+            "f1_mean",
+        ] {
+            assert!(!scene[key].is_null(), "scene {key}");
+        }
+    }
+    assert_eq!(v["thresholds_deg"], serde_json::json!([5.0, 10.0, 20.0]));
+    assert!(v["per_pair"][1]["direct"]["rotation_deg"].is_null());
+    // It reads back as written (failures as ∞; floats to the last digit or so).
+    let back = Evaluation::read_json(&path).unwrap();
+    assert_eq!((&back.method, &back.data), (&ev.method, &ev.data));
+    assert_eq!(back.direct.scenes.len(), 1);
+    assert_eq!(back.direct.overall.pairs, ev.direct.overall.pairs);
+    assert!(
+        (back.ransac.unwrap().overall.auc[2] - ev.ransac.as_ref().unwrap().overall.auc[2]).abs()
+            < 1e-9
+    );
+    assert_eq!(back.per_pair.len(), 3);
+    assert!(back.per_pair[1].direct.max().is_infinite());
+    assert!(
+        (back.per_pair[0].ransac.unwrap().max() - ev.per_pair[0].ransac.unwrap().max()).abs()
+            < 1e-9
+    );
+    assert_eq!(back.eval, ev.eval);
+
+    // Without RANSAC the key is there and null.
+    let plain = evaluate(synthetic_pairs(1, 50, 9), &cfg, false, gt_predictor).unwrap();
+    plain.write_json(&path).unwrap();
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(v.as_object().unwrap().contains_key("ransac") && v["ransac"].is_null());
+
+    // An unwritable destination (its parent is a file) is an error naming it; nothing is left.
+    let bad = path.join("eval.json");
+    let msg = format!("{:#}", ev.write_json(&bad).unwrap_err());
+    assert!(msg.contains(&bad.display().to_string()), "{msg}");
+    let count = std::fs::read_dir(dir.path()).unwrap().count();
+    assert_eq!(count, 1);
+}

@@ -1,0 +1,134 @@
+//! `corrmoe-launch bench`: the training step (forward + losses + backward + Adam) and inference
+//! timed on one device, printed as a table (and JSON). Not a test: numbers depend on the machine.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use clap::Args;
+use corrmoe_config::{DeviceSpec, Experiment};
+use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
+use corrmoe_train::device::device;
+use corrmoe_train::loss::LossConfig;
+use rand::SeedableRng;
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Experiment whose model and loss settings to use (default: the paper's configuration).
+    #[arg(long)]
+    pub experiment: Option<PathBuf>,
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 2000)]
+    pub n: usize,
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// PMix probability during the timed steps.
+    #[arg(long, default_value_t = 0.35)]
+    pub pmix_p: f64,
+    /// Also write the table as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn peak_gib(dev: &Device) -> Option<f64> {
+    dev.memory_pool_usage().map(|u| u.bytes_reserved as f64 / (1u64 << 30) as f64)
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let exp = match &args.experiment {
+        Some(p) => Experiment::load(p, &args.set)?,
+        None => {
+            let mut e = Experiment::default();
+            e.data.n = args.n;
+            e
+        }
+    };
+    let spec: DeviceSpec = args.device.parse()?;
+    let plain = device(&spec)?;
+    plain.seed(exp.train.seed);
+    let dev = plain.clone().autodiff();
+    let (b, n) = (args.batch, args.n);
+    let params = SyntheticParams { pairs: b.max(2), n, outlier_ratio: 0.9, noise_px: 1.0, seed: 7 };
+    let source = Source::memory(synthetic::generate(&params)?, 8)?;
+    let cfg = LoaderConfig { batch_size: b, max_points: n, prefetch: 1, ..LoaderConfig::default() };
+    let batch = Loader::new(source, cfg, LoaderState::default())?.next().context("no batch")??;
+    let to = |d: &Device| {
+        (
+            Tensor::<3>::from_data(TensorData::new(batch.xs.clone(), [b, batch.n, 4]), d),
+            Tensor::<2>::from_data(TensorData::new(batch.ys.clone(), [b, batch.n]), d),
+            Tensor::<3>::from_data(TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]), d),
+        )
+    };
+    let loss_cfg = LossConfig {
+        label_threshold: exp.train.label_threshold,
+        ess_weight: exp.train.ess_weight,
+        ess_start: 0,
+        ess_margin: exp.train.ess_margin,
+    };
+    let mut model = CorrMoe::new(&exp.model, &dev);
+    let mut optim = AdamConfig::new().with_epsilon(exp.train.adam_eps as f32).init();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let sampler = PmixSampler { p: args.pmix_p, alpha: exp.model.pmix.alpha };
+    let mut times = Vec::new();
+    let mut losses = Vec::new();
+    for step in 0..args.warmup + args.steps {
+        let t0 = Instant::now();
+        let (xs, ys, virt) = to(&dev);
+        let out = model.forward(xs, Some(ys), &sampler.sample(b, &mut rng));
+        let loss = loss_cfg.loss(&out, virt, 1);
+        let grads = GradientsParams::from_grads(loss.total.backward(), &model);
+        model = optim.step(exp.train.lr, model, grads);
+        let value: Vec<f32> = loss.total.inner().into_data().convert::<f32>().try_into_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        if step >= args.warmup {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+            losses.push(value[0]);
+        }
+    }
+    let train_peak = peak_gib(&plain);
+    let train_ms = median(times);
+
+    let eval_model = model.valid();
+    let xs1 = Tensor::<3>::from_data(TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]), &plain);
+    let mut infer = Vec::new();
+    for step in 0..args.warmup + args.steps {
+        let t0 = Instant::now();
+        let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
+        let _: Vec<f32> = out.e_hat.into_data().convert::<f32>().try_into_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        if step >= args.warmup {
+            infer.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let infer_ms = median(infer);
+    let peak = |p: Option<f64>| p.map(|g| format!("{g:.2}")).unwrap_or_else(|| "n/a".into());
+    println!("corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps", batch.n, model.parameter_count(), args.steps);
+    println!("| mode | ms/step | it/s | peak GiB (reserved) |");
+    println!("|---|---|---|---|");
+    println!("| train (fwd+loss+bwd+adam) | {train_ms:.1} | {:.2} | {} |", 1e3 / train_ms, peak(train_peak));
+    println!("| infer (B=1) | {infer_ms:.1} | {:.2} | {} |", 1e3 / infer_ms, peak(peak_gib(&plain)));
+    println!("losses over timed steps: first {:.4}, last {:.4}", losses[0], losses[losses.len() - 1]);
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
+            "train_ms": train_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms, "losses": losses,
+        });
+        corrmoe_train::checkpoint::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    }
+    Ok(())
+}

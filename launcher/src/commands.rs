@@ -1,0 +1,171 @@
+//! The subcommands: each resolves its inputs, calls the library crates and reports.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::{Context, bail};
+use burn::prelude::*;
+use clap::Args;
+use corrmoe_config::{DeviceSpec, Experiment};
+use corrmoe_data::{EvalPairs, Source, SyntheticParams, synthetic, write_dump};
+use corrmoe_dist::Solo;
+use corrmoe_model::CorrMoe;
+use corrmoe_train::checkpoint;
+use corrmoe_train::device::device;
+use corrmoe_train::eval;
+use corrmoe_train::predict::predict;
+use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
+use corrmoe_train::trainer::{TrainOptions, min_points, train as run_training};
+
+use crate::RunArgs;
+
+/// `--device` is one more override, applied last.
+fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
+    let mut all = set.to_vec();
+    if let Some(d) = device {
+        all.push(format!("run.device=\"{d}\""));
+    }
+    all
+}
+
+pub fn train(args: &RunArgs) -> anyhow::Result<()> {
+    let path = args.experiment.as_ref().expect("checked by the caller");
+    let exp = Experiment::load(path, &overrides(&args.set, &args.device))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing signal handlers")?;
+    }
+    let outcome = run_training(
+        &exp,
+        TrainOptions { resume: args.resume, collective: Box::new(Solo), stop },
+    )?;
+    let dir = outcome.run_dir.display();
+    if outcome.interrupted {
+        eprintln!("stopped at iteration {}; resume with `corrmoe-launch {} --resume`", outcome.iteration, path.display());
+    } else {
+        eprintln!("finished {} iterations", outcome.iteration);
+    }
+    eprintln!("run directory: {dir}");
+    eprintln!("checkpoints:   {dir}/checkpoints/");
+    eprintln!("tensorboard:   tensorboard --logdir {dir}/tb");
+    Ok(())
+}
+
+pub fn info(path: &Path, set: &[String]) -> anyhow::Result<()> {
+    if path.extension().is_some_and(|e| e == "toml") {
+        let exp = Experiment::load(path, set)?;
+        print!("{}", exp.to_toml());
+        let model = CorrMoe::new(&exp.model, &Device::flex());
+        println!("parameters: {}", model.parameter_count());
+        return Ok(());
+    }
+    let file = checkpoint::resolve(path, false).map_err(anyhow::Error::msg)?;
+    let (state, model) = load_checkpoint_model(&file, &Device::flex())?;
+    println!("checkpoint: {}", file.display());
+    println!("iteration: {}", state.iteration);
+    println!("epoch: {}", state.loader.epoch);
+    println!("batch-in-epoch: {}", state.loader.batch_in_epoch);
+    println!("skipped-steps: {}", state.skipped_steps);
+    println!("parameters: {}", model.parameter_count());
+    println!("param-digest: {}", param_digest(&model));
+    println!("--- configuration ---");
+    print!("{}", state.config);
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Run directory or checkpoint file of the model to evaluate.
+    pub model: Option<PathBuf>,
+    /// Dump (HDF5, OANet layout) to evaluate on.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Also report the RANSAC post-processed pose.
+    #[arg(long)]
+    pub ransac: bool,
+    /// Evaluate a classical pipeline instead of a model: `ransac` (robust estimator on all matches).
+    #[arg(long, value_name = "NAME")]
+    pub baseline: Option<String>,
+    /// Use the best checkpoint of a run directory instead of the latest.
+    #[arg(long)]
+    pub best: bool,
+    /// Device for the network: `cpu`, `cuda`, `cuda:<i>`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Seed of the robust estimator.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let evaluation = match (&args.baseline, &args.model) {
+        (Some(name), None) => {
+            if name != "ransac" {
+                bail!("--baseline {name}: unknown baseline (known: ransac)");
+            }
+            let cfg = corrmoe_config::EvalConfig::default();
+            let pairs = EvalPairs::new(Source::dump(&args.data, 8)?, 2)?;
+            eval::evaluate(pairs, &cfg, false, |b| eval::ransac_baseline(b, &cfg, args.seed))?
+                .labelled("ransac-baseline", &args.data)
+        }
+        (None, Some(model_path)) => {
+            let file = checkpoint::resolve(model_path, args.best).map_err(anyhow::Error::msg)?;
+            let dev = device(&args.device.parse::<DeviceSpec>()?)?;
+            let (state, model) = load_checkpoint_model(&file, &dev)?;
+            let exp = Experiment::from_toml_str(&state.config)
+                .with_context(|| format!("{}: stored configuration", file.display()))?;
+            let model = model.valid();
+            let pairs = EvalPairs::new(Source::dump(&args.data, min_points(&exp))?, 2)?;
+            eval::evaluate(pairs, &exp.eval, args.ransac, |b| predict(&model, b, &dev))?
+                .labelled(&format!("corrmoe@{}", state.iteration), &args.data)
+        }
+        (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),
+        (None, None) => bail!("nothing to evaluate: give a run directory or checkpoint, or --baseline ransac"),
+    };
+    print!("{}", evaluation.to_table());
+    if let Some(json) = &args.json {
+        evaluation.write_json(json)?;
+        eprintln!("wrote {}", json.display());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct SynthArgs {
+    /// Output file (HDF5, dump layout).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of pairs.
+    #[arg(long, default_value_t = 100)]
+    pub pairs: usize,
+    /// Correspondences per pair.
+    #[arg(long, default_value_t = 2000)]
+    pub n: usize,
+    /// Share of outliers in [0, 1).
+    #[arg(long, default_value_t = 0.55)]
+    pub outlier_ratio: f64,
+    /// Pixel noise of the inliers (standard deviation, px).
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_px: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn synth(args: &SynthArgs) -> anyhow::Result<()> {
+    let params = SyntheticParams {
+        pairs: args.pairs,
+        n: args.n,
+        outlier_ratio: args.outlier_ratio,
+        noise_px: args.noise_px,
+        seed: args.seed,
+    };
+    let pairs = synthetic::generate(&params)?;
+    write_dump(&args.out, &pairs)?;
+    let inliers: f64 = pairs.iter().map(|p| p.inlier_ratio()).sum::<f64>() / pairs.len().max(1) as f64;
+    eprintln!("wrote {} pairs to {} (inlier ratio {:.3})", pairs.len(), args.out.display(), inliers);
+    Ok(())
+}

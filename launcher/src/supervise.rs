@@ -1,0 +1,475 @@
+//! The launcher's side of a multi-worker run on one node: start one worker process per local
+//! rank, relay their output (rank-prefixed, to our stderr and the run's log file), and when one
+//! dies stop the rest and start the whole group again from the latest checkpoint, a bounded
+//! number of times. Knows nothing of the model: a worker is a program, arguments and the rank
+//! variables of [`LaunchPlan::worker_env`].
+
+use std::ffi::OsString;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex, mpsc};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use corrmoe_dist::{LaunchPlan, WorkerRank};
+
+/// The environment variable that tells a worker how many times its group was restarted.
+pub const RESTART_VAR: &str = "CORRMOE_RESTART";
+
+/// How long a worker has between SIGTERM and SIGKILL by default.
+pub const DEFAULT_GRACE: Duration = Duration::from_secs(10);
+
+/// What to run as a worker. Each one also gets `RANK`, `LOCAL_RANK`, `WORLD_SIZE`, ... from the
+/// plan and [`RESTART_VAR`]; its `LOCAL_RANK` is the GPU it should use.
+///
+/// The arguments must not make the worker a launcher again (no `--nproc-per-node`/`--nnodes`/
+/// `--node-rank`): those flags take precedence over the rank variables in `plan_launch`.
+#[derive(Clone, Debug)]
+pub struct WorkerSpec {
+    pub program: PathBuf,
+    pub args: Vec<OsString>,
+    /// Appended to `args` when the group is restarted (e.g. `--resume`).
+    pub restart_args: Vec<OsString>,
+    /// Extra environment for every worker.
+    pub env: Vec<(OsString, OsString)>,
+    /// SIGTERM to SIGKILL.
+    pub grace: Duration,
+}
+
+impl WorkerSpec {
+    /// This very executable with `args`.
+    pub fn current_exe<I, S>(args: I) -> Result<Self>
+    where
+        I: IntoIterator<Item = S>,
+        S: Into<OsString>,
+    {
+        Ok(WorkerSpec {
+            program: std::env::current_exe().context("finding the launcher's own executable")?,
+            args: args.into_iter().map(Into::into).collect(),
+            restart_args: Vec::new(),
+            env: Vec::new(),
+            grace: DEFAULT_GRACE,
+        })
+    }
+}
+
+/// Runs `plan.workers` as processes until all exit. Returns success if they all succeed;
+/// otherwise, once `max_restarts` restarts of the whole group are used up, the exit status of the
+/// worker that failed first. `Err` only when a worker cannot be started or the log not written.
+///
+/// Spawn from a thread that outlives the workers (the main thread): each worker is asked to
+/// receive SIGTERM when its parent thread dies, so a killed launcher leaves no orphans.
+pub fn supervise(
+    spec: &WorkerSpec,
+    plan: &LaunchPlan,
+    max_restarts: u32,
+    log: &Path,
+) -> Result<ExitStatus> {
+    let log = Log::open(log)?;
+    let mut restart = 0;
+    loop {
+        match run_group(spec, plan, restart, &log)? {
+            Outcome::Finished(status) => {
+                log.note(&format!(
+                    "all {} workers finished{}",
+                    plan.workers.len(),
+                    if restart > 0 {
+                        format!(" after {restart} restart(s)")
+                    } else {
+                        String::new()
+                    }
+                ));
+                return Ok(status);
+            }
+            Outcome::Failed { rank, status } if restart < max_restarts => {
+                restart += 1;
+                log.note(&format!(
+                    "rank {rank} {}; restart {restart} of {max_restarts} from the latest checkpoint",
+                    describe(status)
+                ));
+            }
+            Outcome::Failed { rank, status } => {
+                log.note(&format!(
+                    "rank {rank} {}; no restarts left ({max_restarts} allowed)",
+                    describe(status)
+                ));
+                return Ok(status);
+            }
+        }
+    }
+}
+
+enum Outcome {
+    Finished(ExitStatus),
+    Failed { rank: usize, status: ExitStatus },
+}
+
+struct Worker {
+    rank: WorkerRank,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+/// One launch of the whole group, to its end.
+fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> Result<Outcome> {
+    let (done_tx, done_rx) = mpsc::channel::<()>();
+    let mut workers: Vec<Worker> = Vec::with_capacity(plan.workers.len());
+    let mut readers = 0;
+    for rank in &plan.workers {
+        let child = match spawn(spec, plan, rank, restart) {
+            Ok(child) => child,
+            Err(e) => {
+                stop(&mut workers, spec.grace, log);
+                return Err(e);
+            }
+        };
+        let mut worker = Worker {
+            rank: *rank,
+            child,
+            status: None,
+        };
+        let prefix = format!("[rank {}] ", rank.rank);
+        for pipe in [
+            worker.child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>),
+            worker.child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let (log, prefix, done) = (log.clone(), prefix.clone(), done_tx.clone());
+            readers += 1;
+            std::thread::spawn(move || {
+                relay(pipe, &prefix, &log);
+                let _ = done.send(());
+            });
+        }
+        workers.push(worker);
+    }
+    drop(done_tx);
+
+    let mut failed: Option<(usize, ExitStatus)> = None;
+    let mut last_ok = None;
+    while failed.is_none() && workers.iter().any(|w| w.status.is_none()) {
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            if let Some(status) = w.child.try_wait().context("waiting for a worker")? {
+                w.status = Some(status);
+                if status.success() {
+                    last_ok = Some(status);
+                } else if failed.is_none() {
+                    failed = Some((w.rank.rank, status));
+                }
+            }
+        }
+        if failed.is_none() {
+            std::thread::sleep(Duration::from_millis(25));
+        }
+    }
+    if let Some((rank, status)) = failed {
+        log.note(&format!("rank {rank} {}; stopping the others", describe(status)));
+        stop(&mut workers, spec.grace, log);
+    }
+    // The relays end at EOF; a grandchild still holding a pipe must not hold us forever.
+    let deadline = Instant::now() + Duration::from_secs(2);
+    for _ in 0..readers {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if done_rx.recv_timeout(left).is_err() {
+            break;
+        }
+    }
+    Ok(match (failed, last_ok) {
+        (Some((rank, status)), _) => Outcome::Failed { rank, status },
+        (None, Some(status)) => Outcome::Finished(status),
+        (None, None) => Outcome::Finished(ExitStatus::from_raw(0)),
+    })
+}
+
+fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) -> Result<Child> {
+    let mut cmd = Command::new(&spec.program);
+    cmd.args(&spec.args);
+    if restart > 0 {
+        cmd.args(&spec.restart_args);
+    }
+    cmd.envs(spec.env.iter().map(|(k, v)| (k, v)))
+        .envs(plan.worker_env(rank))
+        .env(RESTART_VAR, restart.to_string())
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: only async-signal-safe calls (prctl, getppid, _exit) between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if libc::getppid() != parent {
+                libc::_exit(1); // the launcher died before the request took hold
+            }
+            Ok(())
+        });
+    }
+    cmd.spawn().with_context(|| {
+        format!(
+            "starting rank {} ({})",
+            rank.rank,
+            spec.program.display()
+        )
+    })
+}
+
+/// SIGTERM to every running worker, SIGKILL to those still running after `grace`, then reap.
+fn stop(workers: &mut [Worker], grace: Duration, log: &Log) {
+    let signal_all = |workers: &mut [Worker], sig| {
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            // Still unreaped, so the pid cannot have been reused.
+            unsafe { libc::kill(w.child.id() as libc::pid_t, sig) };
+        }
+    };
+    let poll = |workers: &mut [Worker]| {
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            if let Ok(Some(status)) = w.child.try_wait() {
+                w.status = Some(status);
+            }
+        }
+        workers.iter().all(|w| w.status.is_some())
+    };
+    if poll(workers) {
+        return;
+    }
+    signal_all(workers, libc::SIGTERM);
+    let deadline = Instant::now() + grace;
+    while Instant::now() < deadline {
+        if poll(workers) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let stubborn: Vec<usize> = workers
+        .iter()
+        .filter(|w| w.status.is_none())
+        .map(|w| w.rank.rank)
+        .collect();
+    log.note(&format!(
+        "ranks {stubborn:?} ignored SIGTERM for {:.1}s; sending SIGKILL",
+        grace.as_secs_f64()
+    ));
+    signal_all(workers, libc::SIGKILL);
+    for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+        w.status = w.child.wait().ok();
+    }
+}
+
+/// "exited with status 3" / "was killed by signal 9 (SIGKILL)".
+fn describe(status: ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exited with status {code}"),
+        (None, Some(sig)) => {
+            let name = match sig {
+                libc::SIGHUP => " (SIGHUP)",
+                libc::SIGINT => " (SIGINT)",
+                libc::SIGQUIT => " (SIGQUIT)",
+                libc::SIGILL => " (SIGILL)",
+                libc::SIGABRT => " (SIGABRT)",
+                libc::SIGBUS => " (SIGBUS)",
+                libc::SIGFPE => " (SIGFPE)",
+                libc::SIGKILL => " (SIGKILL)",
+                libc::SIGSEGV => " (SIGSEGV)",
+                libc::SIGPIPE => " (SIGPIPE)",
+                libc::SIGTERM => " (SIGTERM)",
+                _ => "",
+            };
+            format!("was killed by signal {sig}{name}")
+        }
+        (None, None) => format!("ended ({status})"),
+    }
+}
+
+/// Copies a worker's pipe to the log line by line, with the rank prefix. Bytes pass unchanged
+/// (no UTF-8 requirement); a last line without newline is still written.
+fn relay(pipe: Box<dyn Read + Send>, prefix: &str, log: &Log) {
+    let mut reader = BufReader::new(pipe);
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        match reader.read_until(b'\n', &mut line) {
+            Ok(0) | Err(_) => return,
+            Ok(_) => {
+                if line.last() == Some(&b'\n') {
+                    line.pop();
+                }
+                log.line(prefix.as_bytes(), &line);
+            }
+        }
+    }
+}
+
+/// Our stderr and the run's log file, written a whole line at a time.
+#[derive(Clone)]
+struct Log {
+    file: Arc<Mutex<File>>,
+}
+
+impl Log {
+    fn open(path: &Path) -> Result<Self> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the log directory {}", dir.display()))?;
+        }
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening the log {}", path.display()))?;
+        Ok(Log {
+            file: Arc::new(Mutex::new(file)),
+        })
+    }
+
+    fn line(&self, prefix: &[u8], text: &[u8]) {
+        let mut buf = Vec::with_capacity(prefix.len() + text.len() + 1);
+        buf.extend_from_slice(prefix);
+        buf.extend_from_slice(text);
+        buf.push(b'\n');
+        // One lock for both sinks keeps the two in the same order.
+        let mut file = self.file.lock().unwrap_or_else(|p| p.into_inner());
+        let _ = std::io::stderr().lock().write_all(&buf);
+        let _ = file.write_all(&buf);
+    }
+
+    fn note(&self, text: &str) {
+        self.line(b"[launcher] ", text.as_bytes());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use corrmoe_dist::{LaunchFlags, plan_launch};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    fn plan(nproc: usize) -> LaunchPlan {
+        let flags = LaunchFlags {
+            nproc_per_node: Some(nproc),
+            ..Default::default()
+        };
+        plan_launch(&flags, |_| None, 1).unwrap()
+    }
+
+    fn sh(script: &str) -> WorkerSpec {
+        WorkerSpec {
+            program: "sh".into(),
+            args: vec!["-c".into(), script.into(), "worker".into()],
+            restart_args: vec!["--resume".into()],
+            env: vec![("CORRMOE_TEST_EXTRA".into(), "x".into())],
+            grace: Duration::from_secs(5),
+        }
+    }
+
+    fn log_path(name: &str) -> PathBuf {
+        static N: AtomicUsize = AtomicUsize::new(0);
+        std::env::temp_dir()
+            .join(format!(
+                "corrmoe-supervise-{}-{}-{name}",
+                std::process::id(),
+                N.fetch_add(1, Ordering::SeqCst)
+            ))
+            .join("log.txt")
+    }
+
+    fn read(path: &Path) -> String {
+        std::fs::read_to_string(path).unwrap()
+    }
+
+    #[test]
+    fn output_is_prefixed_with_the_rank_and_success_is_success() {
+        let log = log_path("ok");
+        let spec = sh(r#"echo "out $RANK of $WORLD_SIZE on $LOCAL_RANK $CORRMOE_TEST_EXTRA"; echo "err $RANK" >&2; printf 'no newline'"#);
+        let status = supervise(&spec, &plan(2), 3, &log).unwrap();
+        assert!(status.success());
+        let text = read(&log);
+        for needle in [
+            "[rank 0] out 0 of 2 on 0 x\n",
+            "[rank 1] out 1 of 2 on 1 x\n",
+            "[rank 0] err 0\n",
+            "[rank 1] err 1\n",
+            "[rank 1] no newline\n",
+            "[launcher] all 2 workers finished\n",
+        ] {
+            assert!(text.contains(needle), "{needle:?} missing from:\n{text}");
+        }
+    }
+
+    #[test]
+    fn the_first_failure_stops_the_others_and_is_returned() {
+        let log = log_path("fail");
+        let spec = sh(r#"if [ "$RANK" = 2 ]; then exit 3; fi; exec sleep 30"#);
+        let start = Instant::now();
+        let status = supervise(&spec, &plan(3), 0, &log).unwrap();
+        assert_eq!(status.code(), Some(3));
+        assert!(start.elapsed() < Duration::from_secs(10), "{:?}", start.elapsed());
+        let text = read(&log);
+        assert!(
+            text.contains("[launcher] rank 2 exited with status 3; no restarts left (0 allowed)"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_dead_worker_restarts_the_group_with_the_restart_args() {
+        let log = log_path("restart");
+        // Rank 1 kills itself on the first two launches; the third goes through.
+        let spec = sh(r#"if [ "$CORRMOE_RESTART" -lt 2 ]; then
+                if [ "$RANK" = 1 ]; then kill -9 $$; fi
+                exec sleep 30
+            fi
+            echo "done restart=$CORRMOE_RESTART arg=$1""#);
+        let status = supervise(&spec, &plan(2), 3, &log).unwrap();
+        assert!(status.success());
+        let text = read(&log);
+        for needle in [
+            "[launcher] rank 1 was killed by signal 9 (SIGKILL); restart 1 of 3 from the latest checkpoint",
+            "[launcher] rank 1 was killed by signal 9 (SIGKILL); restart 2 of 3 from the latest checkpoint",
+            "[rank 0] done restart=2 arg=--resume",
+            "[rank 1] done restart=2 arg=--resume",
+            "[launcher] all 2 workers finished after 2 restart(s)",
+        ] {
+            assert!(text.contains(needle), "{needle:?} missing from:\n{text}");
+        }
+        assert!(!text.contains("restart 3 of 3"), "{text}");
+    }
+
+    #[test]
+    fn restarts_run_out() {
+        let log = log_path("out");
+        let spec = sh(r#"echo "try $CORRMOE_RESTART"; exit 5"#);
+        let status = supervise(&spec, &plan(1), 2, &log).unwrap();
+        assert_eq!(status.code(), Some(5));
+        let text = read(&log);
+        assert_eq!(text.matches("[rank 0] try ").count(), 3, "{text}");
+        assert!(text.contains("restart 2 of 2"), "{text}");
+        assert!(text.contains("no restarts left (2 allowed)"), "{text}");
+    }
+
+    #[test]
+    fn a_worker_ignoring_sigterm_is_killed_after_the_grace() {
+        let log = log_path("grace");
+        let mut spec = sh(r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 5; fi; sleep 0.5; exit 7"#);
+        spec.grace = Duration::from_millis(300);
+        let start = Instant::now();
+        let status = supervise(&spec, &plan(2), 0, &log).unwrap();
+        assert_eq!(status.code(), Some(7));
+        assert!(start.elapsed() < Duration::from_secs(8), "{:?}", start.elapsed());
+        let text = read(&log);
+        assert!(text.contains("ranks [0] ignored SIGTERM"), "{text}");
+    }
+
+    #[test]
+    fn a_missing_program_is_an_error_naming_the_rank() {
+        let log = log_path("missing");
+        let mut spec = sh("true");
+        spec.program = "/nonexistent/corrmoe-worker".into();
+        let err = supervise(&spec, &plan(1), 0, &log).unwrap_err();
+        assert!(format!("{err:#}").contains("starting rank 0"), "{err:#}");
+    }
+}

@@ -1,0 +1,194 @@
+//! End-to-end checks of `corrmoe-launch` as a user runs it, on CPU with tiny configurations.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn launch(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .output()
+        .expect("corrmoe-launch runs")
+}
+
+fn ok(out: &Output) -> String {
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "corrmoe-launch failed:\n{text}");
+    text
+}
+
+fn failed(out: &Output) -> String {
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success(), "corrmoe-launch should have failed:\n{text}");
+    text
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fixture() -> PathBuf {
+    repo().join("../shared/data/realpairs/temple_ring-sift-2000-test.hdf5")
+}
+
+/// A tiny experiment that trains on synthetic data in seconds.
+fn tiny(dir: &Path, name: &str, iterations: u64, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[run]
+name = "{name}"
+dir = "{dir}/{name}"
+device = "cpu"
+[data]
+source = "synthetic"
+n = 96
+prefetch = 2
+[data.synthetic]
+train_pairs = 32
+val_pairs = 4
+outlier_ratio = 0.5
+[model]
+channels = 8
+clusters = 4
+width = 16
+stack_depth = 1
+heads = 2
+stem_resblocks = 1
+[train]
+iterations = {iterations}
+batch_size = 4
+checkpoint_every = 4
+val_every = 6
+log_every = 2
+ess_start = 4
+lr_decay_every = 5
+{extra}
+"#,
+        dir = dir.display()
+    );
+    let path = dir.join(format!("{name}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn digest(run: &Path, cwd: &Path) -> String {
+    let text = ok(&launch(&["info", run.to_str().unwrap()], cwd));
+    text.lines().find_map(|l| l.strip_prefix("param-digest: ")).expect("digest line").to_string()
+}
+
+#[test]
+fn info_prints_the_paper_parameter_count() {
+    let text = ok(&launch(&["info", "experiments/yfcc.toml"], &repo()));
+    assert!(text.contains("parameters: 9961319"), "{text}");
+    assert!(text.contains("stack_depth = 4"), "{text}");
+    let text = ok(&launch(&["info", "experiments/yfcc.toml", "--set", "model.width=128"], &repo()));
+    assert!(text.contains("parameters: 3619943"), "{text}");
+    let text = failed(&launch(&["info", "experiments/yfcc.toml", "--set", "model.top_k=4"], &repo()));
+    assert!(text.contains("model.top_k"), "{text}");
+}
+
+#[test]
+fn a_run_trains_writes_checkpoints_tensorboard_and_metrics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "run", 12, "");
+    let text = ok(&launch(&[exp.to_str().unwrap()], tmp.path()));
+    let run = tmp.path().join("run");
+    assert!(run.join("config.resolved.toml").is_file());
+    let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(ckpts.iter().any(|n| n == "ckpt-000000012.corrmoe"), "{ckpts:?}");
+    assert!(ckpts.iter().any(|n| n == "best.corrmoe"), "{ckpts:?}");
+    let tb: Vec<_> = std::fs::read_dir(run.join("tb")).unwrap().flatten().collect();
+    assert!(tb.iter().any(|e| e.file_name().to_string_lossy().contains("tfevents")));
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 2, "validation at 6 and 12");
+    assert!(text.contains("validation @ 12"), "{text}");
+    let info = ok(&launch(&["info", run.to_str().unwrap()], tmp.path()));
+    assert!(info.contains("iteration: 12"), "{info}");
+}
+
+#[test]
+fn resume_is_bit_identical_to_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let straight = tiny(tmp.path(), "straight", 10, "");
+    ok(&launch(&[straight.to_str().unwrap()], tmp.path()));
+    let split = tiny(tmp.path(), "split", 10, "stop_after = 5");
+    let text = ok(&launch(&[split.to_str().unwrap()], tmp.path()));
+    assert!(text.contains("stopped at iteration 5"), "{text}");
+    ok(&launch(&[split.to_str().unwrap(), "--resume", "--set", "train.stop_after=10"], tmp.path()));
+    assert_eq!(digest(&tmp.path().join("straight"), tmp.path()), digest(&tmp.path().join("split"), tmp.path()));
+    // a fresh start in a directory with checkpoints is refused, so is a resume that changes the model
+    let text = failed(&launch(&[split.to_str().unwrap()], tmp.path()));
+    assert!(text.contains("--resume"), "{text}");
+    let text = failed(&launch(&[split.to_str().unwrap(), "--resume", "--set", "model.experts=2"], tmp.path()));
+    assert!(text.contains("model.experts"), "{text}");
+}
+
+#[test]
+fn corrupted_or_truncated_checkpoints_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "c", 4, "");
+    ok(&launch(&[exp.to_str().unwrap()], tmp.path()));
+    let ck = tmp.path().join("c/checkpoints/ckpt-000000004.corrmoe");
+    let bytes = std::fs::read(&ck).unwrap();
+    let bad = tmp.path().join("flipped.corrmoe");
+    let mut flipped = bytes.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x40;
+    std::fs::write(&bad, &flipped).unwrap();
+    let text = failed(&launch(&["info", bad.to_str().unwrap()], tmp.path()));
+    assert!(text.contains("corrupted") && text.contains("flipped.corrmoe"), "{text}");
+    let cut = tmp.path().join("cut.corrmoe");
+    std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+    let text = failed(&launch(&["info", cut.to_str().unwrap()], tmp.path()));
+    assert!(text.contains("cut.corrmoe") && (text.contains("truncated") || text.contains("corrupted")), "{text}");
+}
+
+#[test]
+fn eval_on_the_shared_fixture_prints_and_writes_the_metrics() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "e", 4, "");
+    ok(&launch(&[exp.to_str().unwrap()], tmp.path()));
+    let json = tmp.path().join("eval.json");
+    let data = fixture();
+    let text = ok(&launch(
+        &["eval", "e", "--data", data.to_str().unwrap(), "--json", json.to_str().unwrap(), "--ransac"],
+        tmp.path(),
+    ));
+    assert!(text.contains("AUC"), "{text}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["pairs"], 40);
+    assert_eq!(v["auc"].as_array().unwrap().len(), 3);
+    assert_eq!(v["map"].as_array().unwrap().len(), 3);
+    for key in ["precision", "recall", "f1", "scenes", "ransac"] {
+        assert!(!v[key].is_null(), "{key} missing in {v}");
+    }
+    assert!(!v["scenes"].as_array().unwrap().is_empty(), "per-scene table: {v}");
+}
+
+#[test]
+fn the_ransac_baseline_has_the_same_format() {
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("b.json");
+    let data = fixture();
+    ok(&launch(&["eval", "--baseline", "ransac", "--data", data.to_str().unwrap(), "--json", json.to_str().unwrap()], tmp.path()));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["method"], "ransac-baseline");
+    assert!(v["auc"][2].as_f64().unwrap() > 48.0, "{}", v["auc"]);
+    let text = failed(&launch(&["eval", "--baseline", "ransac", "--data", "missing.hdf5"], tmp.path()));
+    assert!(text.contains("missing.hdf5"), "{text}");
+}
+
+#[test]
+fn synth_writes_a_dump_that_reads_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("s.hdf5");
+    let text = ok(&launch(&["synth", "--out", out.to_str().unwrap(), "--pairs", "3", "--n", "200", "--outlier-ratio", "0.4", "--seed", "5"], tmp.path()));
+    assert!(text.contains("wrote 3 pairs"), "{text}");
+    let dump = corrmoe_data::Dump::open(&out, 8).unwrap();
+    assert_eq!(dump.len(), 3);
+    let pair = dump.read_pair(0).unwrap();
+    assert_eq!(pair.xs.len(), 200);
+    assert!((pair.inlier_ratio() - 0.6).abs() < 0.1, "{}", pair.inlier_ratio());
+}
