@@ -14,14 +14,25 @@ fn launch(args: &[&str], cwd: &Path) -> Output {
 }
 
 fn ok(out: &Output) -> String {
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success(), "corrmoe-launch failed:\n{text}");
     text
 }
 
 fn failed(out: &Output) -> String {
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(!out.status.success(), "corrmoe-launch should have failed:\n{text}");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        !out.status.success(),
+        "corrmoe-launch should have failed:\n{text}"
+    );
     text
 }
 
@@ -75,7 +86,10 @@ lr_decay_every = 5
 
 fn digest(run: &Path, cwd: &Path) -> String {
     let text = ok(&launch(&["info", run.to_str().unwrap()], cwd));
-    text.lines().find_map(|l| l.strip_prefix("param-digest: ")).expect("digest line").to_string()
+    text.lines()
+        .find_map(|l| l.strip_prefix("param-digest: "))
+        .expect("digest line")
+        .to_string()
 }
 
 #[test]
@@ -83,9 +97,15 @@ fn info_prints_the_paper_parameter_count() {
     let text = ok(&launch(&["info", "experiments/yfcc.toml"], &repo()));
     assert!(text.contains("parameters: 9961319"), "{text}");
     assert!(text.contains("stack_depth = 4"), "{text}");
-    let text = ok(&launch(&["info", "experiments/yfcc.toml", "--set", "model.width=128"], &repo()));
+    let text = ok(&launch(
+        &["info", "experiments/yfcc.toml", "--set", "model.width=128"],
+        &repo(),
+    ));
     assert!(text.contains("parameters: 3619943"), "{text}");
-    let text = failed(&launch(&["info", "experiments/yfcc.toml", "--set", "model.top_k=4"], &repo()));
+    let text = failed(&launch(
+        &["info", "experiments/yfcc.toml", "--set", "model.top_k=4"],
+        &repo(),
+    ));
     assert!(text.contains("model.top_k"), "{text}");
 }
 
@@ -96,11 +116,24 @@ fn a_run_trains_writes_checkpoints_tensorboard_and_metrics() {
     let text = ok(&launch(&[exp.to_str().unwrap()], tmp.path()));
     let run = tmp.path().join("run");
     assert!(run.join("config.resolved.toml").is_file());
-    let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints")).unwrap().flatten().map(|e| e.file_name()).collect();
-    assert!(ckpts.iter().any(|n| n == "ckpt-000000012.corrmoe"), "{ckpts:?}");
+    let ckpts: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name())
+        .collect();
+    assert!(
+        ckpts.iter().any(|n| n == "ckpt-000000012.corrmoe"),
+        "{ckpts:?}"
+    );
     assert!(ckpts.iter().any(|n| n == "best.corrmoe"), "{ckpts:?}");
-    let tb: Vec<_> = std::fs::read_dir(run.join("tb")).unwrap().flatten().collect();
-    assert!(tb.iter().any(|e| e.file_name().to_string_lossy().contains("tfevents")));
+    let tb: Vec<_> = std::fs::read_dir(run.join("tb"))
+        .unwrap()
+        .flatten()
+        .collect();
+    assert!(
+        tb.iter()
+            .any(|e| e.file_name().to_string_lossy().contains("tfevents"))
+    );
     let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 2, "validation at 6 and 12");
     assert!(text.contains("validation @ 12"), "{text}");
@@ -116,12 +149,31 @@ fn resume_is_bit_identical_to_an_uninterrupted_run() {
     let split = tiny(tmp.path(), "split", 10, "stop_after = 5");
     let text = ok(&launch(&[split.to_str().unwrap()], tmp.path()));
     assert!(text.contains("stopped at iteration 5"), "{text}");
-    ok(&launch(&[split.to_str().unwrap(), "--resume", "--set", "train.stop_after=10"], tmp.path()));
-    assert_eq!(digest(&tmp.path().join("straight"), tmp.path()), digest(&tmp.path().join("split"), tmp.path()));
+    ok(&launch(
+        &[
+            split.to_str().unwrap(),
+            "--resume",
+            "--set",
+            "train.stop_after=10",
+        ],
+        tmp.path(),
+    ));
+    assert_eq!(
+        digest(&tmp.path().join("straight"), tmp.path()),
+        digest(&tmp.path().join("split"), tmp.path())
+    );
     // a fresh start in a directory with checkpoints is refused, so is a resume that changes the model
     let text = failed(&launch(&[split.to_str().unwrap()], tmp.path()));
     assert!(text.contains("--resume"), "{text}");
-    let text = failed(&launch(&[split.to_str().unwrap(), "--resume", "--set", "model.experts=2"], tmp.path()));
+    let text = failed(&launch(
+        &[
+            split.to_str().unwrap(),
+            "--resume",
+            "--set",
+            "model.experts=2",
+        ],
+        tmp.path(),
+    ));
     assert!(text.contains("model.experts"), "{text}");
 }
 
@@ -138,11 +190,17 @@ fn corrupted_or_truncated_checkpoints_are_refused() {
     flipped[mid] ^= 0x40;
     std::fs::write(&bad, &flipped).unwrap();
     let text = failed(&launch(&["info", bad.to_str().unwrap()], tmp.path()));
-    assert!(text.contains("corrupted") && text.contains("flipped.corrmoe"), "{text}");
+    assert!(
+        text.contains("corrupted") && text.contains("flipped.corrmoe"),
+        "{text}"
+    );
     let cut = tmp.path().join("cut.corrmoe");
     std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
     let text = failed(&launch(&["info", cut.to_str().unwrap()], tmp.path()));
-    assert!(text.contains("cut.corrmoe") && (text.contains("truncated") || text.contains("corrupted")), "{text}");
+    assert!(
+        text.contains("cut.corrmoe") && (text.contains("truncated") || text.contains("corrupted")),
+        "{text}"
+    );
 }
 
 #[test]
@@ -153,18 +211,30 @@ fn eval_on_the_shared_fixture_prints_and_writes_the_metrics() {
     let json = tmp.path().join("eval.json");
     let data = fixture();
     let text = ok(&launch(
-        &["eval", "e", "--data", data.to_str().unwrap(), "--json", json.to_str().unwrap(), "--ransac"],
+        &[
+            "eval",
+            "e",
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+            "--ransac",
+        ],
         tmp.path(),
     ));
     assert!(text.contains("AUC"), "{text}");
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["pairs"], 40);
     assert_eq!(v["auc"].as_array().unwrap().len(), 3);
     assert_eq!(v["map"].as_array().unwrap().len(), 3);
     for key in ["precision", "recall", "f1", "scenes", "ransac"] {
         assert!(!v[key].is_null(), "{key} missing in {v}");
     }
-    assert!(!v["scenes"].as_array().unwrap().is_empty(), "per-scene table: {v}");
+    assert!(
+        !v["scenes"].as_array().unwrap().is_empty(),
+        "per-scene table: {v}"
+    );
 }
 
 #[test]
@@ -172,11 +242,26 @@ fn the_ransac_baseline_has_the_same_format() {
     let tmp = tempfile::tempdir().unwrap();
     let json = tmp.path().join("b.json");
     let data = fixture();
-    ok(&launch(&["eval", "--baseline", "ransac", "--data", data.to_str().unwrap(), "--json", json.to_str().unwrap()], tmp.path()));
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    ok(&launch(
+        &[
+            "eval",
+            "--baseline",
+            "ransac",
+            "--data",
+            data.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        tmp.path(),
+    ));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["method"], "ransac-baseline");
     assert!(v["auc"][2].as_f64().unwrap() > 48.0, "{}", v["auc"]);
-    let text = failed(&launch(&["eval", "--baseline", "ransac", "--data", "missing.hdf5"], tmp.path()));
+    let text = failed(&launch(
+        &["eval", "--baseline", "ransac", "--data", "missing.hdf5"],
+        tmp.path(),
+    ));
     assert!(text.contains("missing.hdf5"), "{text}");
 }
 
@@ -184,11 +269,30 @@ fn the_ransac_baseline_has_the_same_format() {
 fn synth_writes_a_dump_that_reads_back() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("s.hdf5");
-    let text = ok(&launch(&["synth", "--out", out.to_str().unwrap(), "--pairs", "3", "--n", "200", "--outlier-ratio", "0.4", "--seed", "5"], tmp.path()));
+    let text = ok(&launch(
+        &[
+            "synth",
+            "--out",
+            out.to_str().unwrap(),
+            "--pairs",
+            "3",
+            "--n",
+            "200",
+            "--outlier-ratio",
+            "0.4",
+            "--seed",
+            "5",
+        ],
+        tmp.path(),
+    ));
     assert!(text.contains("wrote 3 pairs"), "{text}");
     let dump = corrmoe_data::Dump::open(&out, 8).unwrap();
     assert_eq!(dump.len(), 3);
     let pair = dump.read_pair(0).unwrap();
     assert_eq!(pair.xs.len(), 200);
-    assert!((pair.inlier_ratio() - 0.6).abs() < 0.1, "{}", pair.inlier_ratio());
+    assert!(
+        (pair.inlier_ratio() - 0.6).abs() < 0.1,
+        "{}",
+        pair.inlier_ratio()
+    );
 }

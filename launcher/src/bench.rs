@@ -47,7 +47,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn peak_gib(dev: &Device) -> Option<f64> {
-    dev.memory_pool_usage().map(|u| u.bytes_reserved as f64 / (1u64 << 30) as f64)
+    dev.memory_pool_usage()
+        .map(|u| u.bytes_reserved as f64 / (1u64 << 30) as f64)
 }
 
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
@@ -64,15 +65,31 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     plain.seed(exp.train.seed);
     let dev = plain.clone().autodiff();
     let (b, n) = (args.batch, args.n);
-    let params = SyntheticParams { pairs: b.max(2), n, outlier_ratio: 0.9, noise_px: 1.0, seed: 7 };
+    let params = SyntheticParams {
+        pairs: b.max(2),
+        n,
+        outlier_ratio: 0.9,
+        noise_px: 1.0,
+        seed: 7,
+    };
     let source = Source::memory(synthetic::generate(&params)?, 8)?;
-    let cfg = LoaderConfig { batch_size: b, max_points: n, prefetch: 1, ..LoaderConfig::default() };
-    let batch = Loader::new(source, cfg, LoaderState::default())?.next().context("no batch")??;
+    let cfg = LoaderConfig {
+        batch_size: b,
+        max_points: n,
+        prefetch: 1,
+        ..LoaderConfig::default()
+    };
+    let batch = Loader::new(source, cfg, LoaderState::default())?
+        .next()
+        .context("no batch")??;
     let to = |d: &Device| {
         (
             Tensor::<3>::from_data(TensorData::new(batch.xs.clone(), [b, batch.n, 4]), d),
             Tensor::<2>::from_data(TensorData::new(batch.ys.clone(), [b, batch.n]), d),
-            Tensor::<3>::from_data(TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]), d),
+            Tensor::<3>::from_data(
+                TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
+                d,
+            ),
         )
     };
     let loss_cfg = LossConfig {
@@ -82,9 +99,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         ess_margin: exp.train.ess_margin,
     };
     let mut model = CorrMoe::new(&exp.model, &dev);
-    let mut optim = AdamConfig::new().with_epsilon(exp.train.adam_eps as f32).init();
+    let mut optim = AdamConfig::new()
+        .with_epsilon(exp.train.adam_eps as f32)
+        .init();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let sampler = PmixSampler { p: args.pmix_p, alpha: exp.model.pmix.alpha };
+    let sampler = PmixSampler {
+        p: args.pmix_p,
+        alpha: exp.model.pmix.alpha,
+    };
     let mut times = Vec::new();
     let mut losses = Vec::new();
     for step in 0..args.warmup + args.steps {
@@ -94,7 +116,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         let loss = loss_cfg.loss(&out, virt, 1);
         let grads = GradientsParams::from_grads(loss.total.backward(), &model);
         model = optim.step(exp.train.lr, model, grads);
-        let value: Vec<f32> = loss.total.inner().into_data().convert::<f32>().try_into_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let value: Vec<f32> = loss
+            .total
+            .inner()
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         if step >= args.warmup {
             times.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -105,30 +133,58 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let train_ms = median(times);
 
     let eval_model = model.valid();
-    let xs1 = Tensor::<3>::from_data(TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]), &plain);
+    let xs1 = Tensor::<3>::from_data(
+        TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]),
+        &plain,
+    );
     let mut infer = Vec::new();
     for step in 0..args.warmup + args.steps {
         let t0 = Instant::now();
         let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
-        let _: Vec<f32> = out.e_hat.into_data().convert::<f32>().try_into_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let _: Vec<f32> = out
+            .e_hat
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         if step >= args.warmup {
             infer.push(t0.elapsed().as_secs_f64() * 1e3);
         }
     }
     let infer_ms = median(infer);
     let peak = |p: Option<f64>| p.map(|g| format!("{g:.2}")).unwrap_or_else(|| "n/a".into());
-    println!("corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps", batch.n, model.parameter_count(), args.steps);
+    println!(
+        "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps",
+        batch.n,
+        model.parameter_count(),
+        args.steps
+    );
     println!("| mode | ms/step | it/s | peak GiB (reserved) |");
     println!("|---|---|---|---|");
-    println!("| train (fwd+loss+bwd+adam) | {train_ms:.1} | {:.2} | {} |", 1e3 / train_ms, peak(train_peak));
-    println!("| infer (B=1) | {infer_ms:.1} | {:.2} | {} |", 1e3 / infer_ms, peak(peak_gib(&plain)));
-    println!("losses over timed steps: first {:.4}, last {:.4}", losses[0], losses[losses.len() - 1]);
+    println!(
+        "| train (fwd+loss+bwd+adam) | {train_ms:.1} | {:.2} | {} |",
+        1e3 / train_ms,
+        peak(train_peak)
+    );
+    println!(
+        "| infer (B=1) | {infer_ms:.1} | {:.2} | {} |",
+        1e3 / infer_ms,
+        peak(peak_gib(&plain))
+    );
+    println!(
+        "losses over timed steps: first {:.4}, last {:.4}",
+        losses[0],
+        losses[losses.len() - 1]
+    );
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
             "train_ms": train_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms, "losses": losses,
         });
-        corrmoe_train::checkpoint::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+        corrmoe_train::checkpoint::write_atomic(
+            path,
+            serde_json::to_string_pretty(&json)?.as_bytes(),
+        )?;
     }
     Ok(())
 }

@@ -14,8 +14,8 @@ use corrmoe_model::CorrMoe;
 use corrmoe_train::checkpoint;
 use corrmoe_train::device::device;
 use corrmoe_train::eval;
-use corrmoe_train::predict::predict;
 use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
+use corrmoe_train::predict::predict;
 use corrmoe_train::trainer::{TrainOptions, min_points, train as run_training};
 
 use crate::RunArgs;
@@ -34,15 +34,24 @@ pub fn train(args: &RunArgs) -> anyhow::Result<()> {
     let exp = Experiment::load(path, &overrides(&args.set, &args.device))?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing signal handlers")?;
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .context("installing signal handlers")?;
     }
     let outcome = run_training(
         &exp,
-        TrainOptions { resume: args.resume, collective: Box::new(Solo), stop },
+        TrainOptions {
+            resume: args.resume,
+            collective: Box::new(Solo),
+            stop,
+        },
     )?;
     let dir = outcome.run_dir.display();
     if outcome.interrupted {
-        eprintln!("stopped at iteration {}; resume with `corrmoe-launch {} --resume`", outcome.iteration, path.display());
+        eprintln!(
+            "stopped at iteration {}; resume with `corrmoe-launch {} --resume`",
+            outcome.iteration,
+            path.display()
+        );
     } else {
         eprintln!("finished {} iterations", outcome.iteration);
     }
@@ -109,8 +118,10 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             }
             let cfg = corrmoe_config::EvalConfig::default();
             let pairs = EvalPairs::new(Source::dump(&args.data, 8)?, 2)?;
-            eval::evaluate(pairs, &cfg, false, |b| eval::ransac_baseline(b, &cfg, args.seed))?
-                .labelled("ransac-baseline", &args.data)
+            eval::evaluate(pairs, &cfg, false, |b| {
+                eval::ransac_baseline(b, &cfg, args.seed)
+            })?
+            .labelled("ransac-baseline", &args.data)
         }
         (None, Some(model_path)) => {
             let file = checkpoint::resolve(model_path, args.best).map_err(anyhow::Error::msg)?;
@@ -124,7 +135,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 .labelled(&format!("corrmoe@{}", state.iteration), &args.data)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),
-        (None, None) => bail!("nothing to evaluate: give a run directory or checkpoint, or --baseline ransac"),
+        (None, None) => {
+            bail!("nothing to evaluate: give a run directory or checkpoint, or --baseline ransac")
+        }
     };
     print!("{}", evaluation.to_table());
     if let Some(json) = &args.json {
@@ -165,7 +178,13 @@ pub fn synth(args: &SynthArgs) -> anyhow::Result<()> {
     };
     let pairs = synthetic::generate(&params)?;
     write_dump(&args.out, &pairs)?;
-    let inliers: f64 = pairs.iter().map(|p| p.inlier_ratio()).sum::<f64>() / pairs.len().max(1) as f64;
-    eprintln!("wrote {} pairs to {} (inlier ratio {:.3})", pairs.len(), args.out.display(), inliers);
+    let inliers: f64 =
+        pairs.iter().map(|p| p.inlier_ratio()).sum::<f64>() / pairs.len().max(1) as f64;
+    eprintln!(
+        "wrote {} pairs to {} (inlier ratio {:.3})",
+        pairs.len(),
+        args.out.display(),
+        inliers
+    );
     Ok(())
 }

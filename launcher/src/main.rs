@@ -10,7 +10,12 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "corrmoe-launch", version, about, args_conflicts_with_subcommands = true)]
+#[command(
+    name = "corrmoe-launch",
+    version,
+    about,
+    args_conflicts_with_subcommands = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -60,7 +65,9 @@ fn main() -> ExitCode {
         Some(Command::Bench(args)) => bench::run(&args),
         None => match &cli.run.experiment {
             Some(_) => commands::train(&cli.run),
-            None => Err(anyhow::anyhow!("no experiment file given (try `corrmoe-launch --help`)")),
+            None => Err(anyhow::anyhow!(
+                "no experiment file given (try `corrmoe-launch --help`)"
+            )),
         },
     };
     match result {

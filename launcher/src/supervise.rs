@@ -133,8 +133,16 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
         };
         let prefix = format!("[rank {}] ", rank.rank);
         for pipe in [
-            worker.child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>),
-            worker.child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>),
+            worker
+                .child
+                .stdout
+                .take()
+                .map(|p| Box::new(p) as Box<dyn Read + Send>),
+            worker
+                .child
+                .stderr
+                .take()
+                .map(|p| Box::new(p) as Box<dyn Read + Send>),
         ]
         .into_iter()
         .flatten()
@@ -168,7 +176,10 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
         }
     }
     if let Some((rank, status)) = failed {
-        log.note(&format!("rank {rank} {}; stopping the others", describe(status)));
+        log.note(&format!(
+            "rank {rank} {}; stopping the others",
+            describe(status)
+        ));
         stop(&mut workers, spec.grace, log);
     }
     // The relays end at EOF; a grandchild still holding a pipe must not hold us forever.
@@ -209,13 +220,8 @@ fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) 
             Ok(())
         });
     }
-    cmd.spawn().with_context(|| {
-        format!(
-            "starting rank {} ({})",
-            rank.rank,
-            spec.program.display()
-        )
-    })
+    cmd.spawn()
+        .with_context(|| format!("starting rank {} ({})", rank.rank, spec.program.display()))
 }
 
 /// SIGTERM to every running worker, SIGKILL to those still running after `grace`, then reap.
@@ -384,7 +390,9 @@ mod tests {
     #[test]
     fn output_is_prefixed_with_the_rank_and_success_is_success() {
         let log = log_path("ok");
-        let spec = sh(r#"echo "out $RANK of $WORLD_SIZE on $LOCAL_RANK $CORRMOE_TEST_EXTRA"; echo "err $RANK" >&2; printf 'no newline'"#);
+        let spec = sh(
+            r#"echo "out $RANK of $WORLD_SIZE on $LOCAL_RANK $CORRMOE_TEST_EXTRA"; echo "err $RANK" >&2; printf 'no newline'"#,
+        );
         let status = supervise(&spec, &plan(2), 3, &log).unwrap();
         assert!(status.success());
         let text = read(&log);
@@ -407,7 +415,11 @@ mod tests {
         let start = Instant::now();
         let status = supervise(&spec, &plan(3), 0, &log).unwrap();
         assert_eq!(status.code(), Some(3));
-        assert!(start.elapsed() < Duration::from_secs(10), "{:?}", start.elapsed());
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "{:?}",
+            start.elapsed()
+        );
         let text = read(&log);
         assert!(
             text.contains("[launcher] rank 2 exited with status 3; no restarts left (0 allowed)"),
@@ -454,12 +466,18 @@ mod tests {
     #[test]
     fn a_worker_ignoring_sigterm_is_killed_after_the_grace() {
         let log = log_path("grace");
-        let mut spec = sh(r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 5; fi; sleep 0.5; exit 7"#);
+        let mut spec = sh(
+            r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 5; fi; sleep 0.5; exit 7"#,
+        );
         spec.grace = Duration::from_millis(300);
         let start = Instant::now();
         let status = supervise(&spec, &plan(2), 0, &log).unwrap();
         assert_eq!(status.code(), Some(7));
-        assert!(start.elapsed() < Duration::from_secs(8), "{:?}", start.elapsed());
+        assert!(
+            start.elapsed() < Duration::from_secs(8),
+            "{:?}",
+            start.elapsed()
+        );
         let text = read(&log);
         assert!(text.contains("ranks [0] ignored SIGTERM"), "{text}");
     }

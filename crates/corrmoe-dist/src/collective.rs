@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use burn::tensor::{Tensor, TensorData};
 
 use crate::error::{DistError, Secs};
-use crate::rendezvous::Rendezvous;
+use crate::rendezvous::{Rendezvous, RendezvousConfig};
 
 /// Collective operations over all ranks, called by every rank in the same order with the same
 /// shapes (a mismatch is an error, not a hang).
@@ -59,6 +59,38 @@ impl Collective for Solo {
         }
         Ok(bytes)
     }
+}
+
+/// Which transport carries the collectives of a multi-rank world.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Transport {
+    /// [`TcpRing`]: host memory over TCP (CPU runs, tests).
+    Tcp,
+    /// `Nccl` on CUDA device `device_index` (the worker's `LOCAL_RANK`-derived GPU).
+    #[cfg(feature = "cuda")]
+    Nccl { device_index: usize },
+}
+
+/// The collective of one worker: [`Solo`] for a world of 1 (no store, no port), otherwise the
+/// rendezvous at `config` followed by `transport`'s setup. `timeout` bounds every collective
+/// afterwards (`dist.collective_timeout_s`); `config.timeout` the meeting
+/// (`dist.rendezvous_timeout_s`).
+pub fn connect(
+    config: RendezvousConfig,
+    transport: Transport,
+    timeout: Duration,
+) -> Result<Box<dyn Collective>, DistError> {
+    if config.world_size == 1 {
+        return Ok(Box::new(Solo));
+    }
+    let rdzv = Rendezvous::join(config)?;
+    Ok(match transport {
+        Transport::Tcp => Box::new(TcpRing::connect(rdzv, timeout)?),
+        #[cfg(feature = "cuda")]
+        Transport::Nccl { device_index } => {
+            Box::new(crate::nccl::Nccl::connect(rdzv, device_index, timeout)?)
+        }
+    })
 }
 
 const MAGIC: u32 = 0x636d_7231; // "cmr1"
@@ -133,16 +165,17 @@ impl TcpRing {
         rdzv.set(&format!("ring/{rank}"), mine.to_string().as_bytes())?;
         let (right_rank, left_rank) = ((rank + 1) % world, (rank + world - 1) % world);
         let theirs = rdzv.get(&format!("ring/{right_rank}"))?;
-        let theirs: SocketAddr = String::from_utf8_lossy(&theirs).parse().map_err(|_| {
-            DistError::Store {
-                addr: rdzv.addr().to_string(),
-                rank,
-                what: format!("rank {right_rank} published a bad ring address"),
-            }
-        })?;
+        let theirs: SocketAddr =
+            String::from_utf8_lossy(&theirs)
+                .parse()
+                .map_err(|_| DistError::Store {
+                    addr: rdzv.addr().to_string(),
+                    rank,
+                    what: format!("rank {right_rank} published a bad ring address"),
+                })?;
         let deadline = Instant::now() + rdzv.timeout();
-        let mut right = TcpStream::connect_timeout(&theirs, rdzv.timeout())
-            .map_err(|e| io(right_rank, e))?;
+        let mut right =
+            TcpStream::connect_timeout(&theirs, rdzv.timeout()).map_err(|e| io(right_rank, e))?;
         let left = accept_until(&listener, deadline).map_err(|e| io(left_rank, e))?;
         for s in [&right, &left] {
             s.set_nodelay(true)
@@ -236,7 +269,9 @@ impl TcpRing {
             detail,
         };
         if magic != MAGIC {
-            return Err(out_of_step("it sent bytes that are not a ring frame".into()));
+            return Err(out_of_step(
+                "it sent bytes that are not a ring frame".into(),
+            ));
         }
         if got_op != op || seq != self.seq || got_tag != tag || len != into.len() as u64 {
             return Err(out_of_step(format!(
@@ -292,14 +327,16 @@ impl TcpRing {
         let bounds: Vec<usize> = (0..=n).map(|i| total * i / n).collect();
         let chunk = |c: usize| bounds[c]..bounds[c + 1];
         let tag = total as u64;
-        let mut scratch = vec![0f32; bounds[1..].windows(2).chain([&bounds[0..2]]).map(|w| w[1] - w[0]).max().unwrap_or(0)];
+        let longest = (0..n).map(|c| chunk(c).len()).max().unwrap_or(0);
+        let mut scratch = vec![0f32; longest];
         // Reduce-scatter: after n-1 steps rank r holds the full sum of chunk r+1.
         for step in 0..n - 1 {
             let send_c = (r + n - step) % n;
             let recv_c = (r + 2 * n - step - 1) % n;
             let recv_len = chunk(recv_c).len();
-            let (out, into) = split_io(data, chunk(send_c), &mut scratch[..recv_len]);
-            self.exchange(OP_ALL_REDUCE, tag, bytemuck::cast_slice(out), bytemuck::cast_slice_mut(into))?;
+            let into = &mut scratch[..recv_len];
+            let out = bytemuck::cast_slice(&data[chunk(send_c)]);
+            self.exchange(OP_ALL_REDUCE, tag, out, bytemuck::cast_slice_mut(into))?;
             for (d, s) in data[chunk(recv_c)].iter_mut().zip(&scratch[..recv_len]) {
                 *d += *s;
             }
@@ -313,8 +350,9 @@ impl TcpRing {
             let send_c = (r + 1 + n - step) % n;
             let recv_c = (r + n - step) % n;
             let recv_len = chunk(recv_c).len();
-            let (out, into) = split_io(data, chunk(send_c), &mut scratch[..recv_len]);
-            self.exchange(OP_ALL_REDUCE, tag, bytemuck::cast_slice(out), bytemuck::cast_slice_mut(into))?;
+            let into = &mut scratch[..recv_len];
+            let out = bytemuck::cast_slice(&data[chunk(send_c)]);
+            self.exchange(OP_ALL_REDUCE, tag, out, bytemuck::cast_slice_mut(into))?;
             data[chunk(recv_c)].copy_from_slice(&scratch[..recv_len]);
             self.seq += 1;
         }
@@ -419,20 +457,11 @@ pub(crate) fn to_host(bucket: Tensor<1>, rank: usize) -> Result<Vec<f32>, DistEr
     bucket
         .into_data()
         .convert::<f32>()
-        .into_vec::<f32>()
+        .try_into_vec::<f32>()
         .map_err(|e| DistError::Tensor {
             rank,
             what: format!("a gradient bucket could not be read as f32: {e:?}"),
         })
-}
-
-/// The chunk to send (borrowed from `data`) and the scratch space to receive into.
-fn split_io<'a>(
-    data: &'a [f32],
-    send: std::ops::Range<usize>,
-    scratch: &'a mut [f32],
-) -> (&'a [f32], &'a mut [f32]) {
-    (&data[send], scratch)
 }
 
 fn send_frame(stream: &mut TcpStream, op: u8, seq: u64, tag: u64, body: &[u8]) -> io::Result<()> {
@@ -483,7 +512,7 @@ fn accept_until(listener: &TcpListener, deadline: Instant) -> io::Result<TcpStre
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rendezvous::{RendezvousConfig, StoreServer};
+    use crate::rendezvous::StoreServer;
     use burn::tensor::Device;
     use std::sync::Arc;
 
@@ -557,7 +586,10 @@ mod tests {
             for i in 0..n {
                 let mean = inputs.iter().map(|v| v[i] as f64).sum::<f64>() / world as f64;
                 let got = results[0][b][i] as f64;
-                assert!((got - mean).abs() <= 1e-6, "bucket {b}[{i}]: {got} vs {mean}");
+                assert!(
+                    (got - mean).abs() <= 1e-6,
+                    "bucket {b}[{i}]: {got} vs {mean}"
+                );
             }
             for r in 1..world {
                 let same = results[r][b]
@@ -616,11 +648,21 @@ mod tests {
             (ok, err)
         });
         // Far below the 30s timeout: a closed socket is noticed at once.
-        assert!(start.elapsed() < Duration::from_secs(15), "{:?}", start.elapsed());
+        assert!(
+            start.elapsed() < Duration::from_secs(15),
+            "{:?}",
+            start.elapsed()
+        );
         assert!(out.iter().all(|(ok, _)| *ok));
         for (rank, (_, err)) in out.iter().enumerate().take(2) {
-            assert!(err.starts_with(&format!("rank {rank}: all-reduce")), "{err}");
-            assert!(err.contains("rank 2 closed") || err.contains("closed"), "{err}");
+            assert!(
+                err.starts_with(&format!("rank {rank}: all-reduce")),
+                "{err}"
+            );
+            assert!(
+                err.contains("rank 2 closed") || err.contains("closed"),
+                "{err}"
+            );
         }
     }
 
@@ -659,6 +701,19 @@ mod tests {
         for msg in out {
             assert!(msg.contains("out of step"), "{msg}");
         }
+    }
+
+    #[test]
+    fn a_world_of_one_needs_no_store() {
+        let config = RendezvousConfig {
+            master_addr: "192.0.2.1".into(), // unroutable: it must not be contacted
+            master_port: 9,
+            rank: 0,
+            world_size: 1,
+            timeout: Duration::from_secs(1),
+        };
+        let solo = connect(config, Transport::Tcp, Duration::from_secs(1)).unwrap();
+        assert_eq!((solo.rank(), solo.world_size()), (0, 1));
     }
 
     #[test]

@@ -2,9 +2,9 @@
 //! ([`rendezvous`]), and how gradients are averaged ([`collective`]; NCCL in `nccl` behind the
 //! `cuda` feature).
 //!
-//! A worker's life: [`plan_launch`] says which rank it is, [`Rendezvous::join`] meets the others
-//! at rank 0's store, and a [`Collective`] ([`Solo`], [`TcpRing`], or `Nccl`) built from the
-//! rendezvous averages the gradient buckets after every backward.
+//! A worker's life: [`plan_launch`] says which rank it is, [`connect`] meets the others at rank
+//! 0's store ([`Rendezvous`]) and returns the [`Collective`] ([`Solo`], [`TcpRing`], or `Nccl`)
+//! that averages the gradient buckets after every backward.
 
 pub mod collective;
 mod error;
@@ -13,7 +13,7 @@ pub mod nccl;
 pub mod ranks;
 pub mod rendezvous;
 
-pub use collective::{Collective, Solo, TcpRing};
+pub use collective::{Collective, Solo, TcpRing, Transport, connect};
 pub use error::{DistError, Secs};
 #[cfg(feature = "cuda")]
 pub use nccl::Nccl;

@@ -85,8 +85,12 @@ impl Nccl {
                     .into(),
             ));
         }
-        let ctx = CudaContext::new(device_index)
-            .map_err(|e| dev("cuCtx (device context)", format!("cuda:{device_index}: {e:?}")))?;
+        let ctx = CudaContext::new(device_index).map_err(|e| {
+            dev(
+                "cuCtx (device context)",
+                format!("cuda:{device_index}: {e:?}"),
+            )
+        })?;
         let stream = ctx
             .new_stream()
             .map_err(|e| dev("cuStreamCreate", format!("{e:?}")))?;
@@ -103,7 +107,10 @@ impl Nccl {
             .collect::<Vec<_>>()
             .try_into()
             .map_err(|v: Vec<_>| {
-                dev("sharing the NCCL id", format!("got {} bytes, not 128", v.len()))
+                dev(
+                    "sharing the NCCL id",
+                    format!("got {} bytes, not 128", v.len()),
+                )
             })?;
         rdzv.barrier("nccl")?;
         let mut comm = std::ptr::null_mut();
@@ -178,7 +185,10 @@ impl Nccl {
                 sys::ncclResult_t::ncclSuccess | sys::ncclResult_t::ncclInProgress
             ) {
                 self.abort();
-                let e = self.device_err(call, format!("NCCL reported {state:?}; communicator aborted"));
+                let e = self.device_err(
+                    call,
+                    format!("NCCL reported {state:?}; communicator aborted"),
+                );
                 return self.fail(e);
             }
             if start.elapsed() > self.timeout {
@@ -193,7 +203,7 @@ impl Nccl {
                 return self.fail(e);
             }
             std::thread::sleep(pause);
-            pause = (pause * 2).min(Duration::from_millis(1));
+            pause = (pause * 2).min(Duration::from_micros(250));
         }
     }
 
@@ -236,7 +246,10 @@ impl Nccl {
             }
         }
         if cube.dtype != DType::F32 {
-            return Err(bad(format!("a gradient bucket is {:?}, not f32", cube.dtype)));
+            return Err(bad(format!(
+                "a gradient bucket is {:?}, not f32",
+                cube.dtype
+            )));
         }
         let strides = cube.meta.strides();
         let n = cube.meta.shape().num_elements();
@@ -246,7 +259,9 @@ impl Nccl {
             )));
         }
         if (cube.handle.size() as usize) < n * 4 {
-            return Err(bad("a gradient bucket's buffer is shorter than its shape".into()));
+            return Err(bad(
+                "a gradient bucket's buffer is shorter than its shape".into()
+            ));
         }
         Ok(cube)
     }
@@ -268,8 +283,9 @@ impl Nccl {
                     .get_resource::<CudaServer>(t.handle.clone())
                     .map_err(|e| self.device_err("cubecl get_resource", e))
             };
-            // Held until NCCL is done: they pin the allocations in place.
-            pairs.push((n, resource(&src)?, resource(&dst)?));
+            // Held until NCCL is done: they keep the allocations alive and in place.
+            let (src_res, dst_res) = (resource(&src)?, resource(&dst)?);
+            pairs.push((n, src_res, dst_res, src, dst));
             outs.push(out);
         }
         // The buckets (and the zeros) are computed before NCCL reads or writes them.
@@ -278,7 +294,7 @@ impl Nccl {
             .map_err(|e| self.device_err("burn device sync", format!("{e:?}")))?;
         self.bind()?;
         nccl::group_start().map_err(|e| self.device_err("ncclGroupStart", format!("{e:?}")))?;
-        for (n, src, dst) in &pairs {
+        for (n, src, dst, _, _) in &pairs {
             if *n == 0 {
                 continue;
             }
@@ -433,5 +449,156 @@ impl Drop for Nccl {
     fn drop(&mut self) {
         // Abort rather than destroy: it never waits for peers that may be gone.
         self.abort();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! On a GPU machine: `cargo test -p corrmoe-dist --features cuda -- --ignored nccl`
+    //! (libnccl.so must be loadable, see the module docs).
+    use super::*;
+    use crate::rendezvous::{RendezvousConfig, StoreServer};
+    use burn::tensor::{Device, TensorData};
+
+    fn values(rank: usize, len: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * 7 + rank * 13) % 1000) as f32 / 37.0 - (rank as f32) * 0.25)
+            .collect()
+    }
+
+    fn host(t: Tensor<1>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()
+    }
+
+    /// `world` ranks on threads, rank r on cuda:r.
+    fn on_gpus<T: Send + 'static>(
+        world: usize,
+        f: impl Fn(Nccl, Device) -> T + Send + Sync + 'static,
+    ) -> Vec<T> {
+        let server = StoreServer::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let port = server.local_addr().port();
+        let mut server = Some(server);
+        let f = std::sync::Arc::new(f);
+        let threads: Vec<_> = (0..world)
+            .map(|rank| {
+                let (f, server) = (f.clone(), if rank == 0 { server.take() } else { None });
+                std::thread::spawn(move || {
+                    let config = RendezvousConfig {
+                        master_addr: "127.0.0.1".into(),
+                        master_port: port,
+                        rank,
+                        world_size: world,
+                        timeout: Duration::from_secs(60),
+                    };
+                    let rdzv = match server {
+                        Some(s) => Rendezvous::join_hosting(s, config),
+                        None => Rendezvous::join(config),
+                    }
+                    .unwrap();
+                    let nccl = Nccl::connect(rdzv, rank, Duration::from_secs(60)).unwrap();
+                    f(nccl, Device::cuda(rank))
+                })
+            })
+            .collect();
+        threads.into_iter().map(|t| t.join().unwrap()).collect()
+    }
+
+    const SIZES: [usize; 5] = [1, 3, 1000, 65_537, 25 << 18];
+
+    fn check(world: usize) {
+        let results = on_gpus(world, move |mut nccl, device| {
+            let rank = nccl.rank();
+            let buckets: Vec<Tensor<1>> = SIZES
+                .iter()
+                .map(|&n| Tensor::from_data(TensorData::new(values(rank, n), [n]), &device))
+                .collect();
+            let inputs: Vec<Vec<f32>> = buckets.iter().map(|b| host(b.clone())).collect();
+            let out = nccl.all_reduce_mean(buckets.clone()).unwrap();
+            // The inputs are untouched (out of place).
+            for (b, i) in buckets.into_iter().zip(&inputs) {
+                assert_eq!(&host(b), i);
+            }
+            // An autodiff-device bucket is accepted too.
+            let ad = Tensor::<1>::from_data(
+                TensorData::new(values(rank, 10), [10]),
+                &device.clone().autodiff(),
+            );
+            let ad = host(nccl.all_reduce_mean(vec![ad]).unwrap().remove(0));
+            nccl.barrier().unwrap();
+            let said = nccl
+                .broadcast_bytes(0, format!("hello from {rank}").into_bytes())
+                .unwrap();
+            assert_eq!(said, b"hello from 0");
+            // Time the 25 MiB bucket.
+            let big =
+                Tensor::from_data(TensorData::new(values(rank, 25 << 18), [25 << 18]), &device);
+            let start = Instant::now();
+            for _ in 0..10 {
+                let _ = nccl.all_reduce_mean(vec![big.clone()]).unwrap();
+            }
+            let per = start.elapsed() / 10;
+            eprintln!("rank {rank}: 25 MiB all-reduce over {world}: {per:?} per call");
+            (out.into_iter().map(host).collect::<Vec<_>>(), ad)
+        });
+        for (b, &n) in SIZES.iter().enumerate() {
+            for i in (0..n).step_by((n / 1000).max(1)) {
+                let mean = (0..world).map(|r| values(r, n)[i] as f64).sum::<f64>() / world as f64;
+                let got = results[0].0[b][i] as f64;
+                assert!(
+                    (got - mean).abs() <= 1e-4 * mean.abs().max(1.0),
+                    "{b}[{i}]: {got} {mean}"
+                );
+            }
+            for r in 1..world {
+                let same = results[r].0[b]
+                    .iter()
+                    .zip(&results[0].0[b])
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(same, "rank {r} differs in bucket {b}");
+            }
+        }
+        let ad_mean: Vec<f32> = (0..10)
+            .map(|i| {
+                ((0..world).map(|r| values(r, 10)[i] as f64).sum::<f64>() / world as f64) as f32
+            })
+            .collect();
+        for (got, want) in results[0].1.iter().zip(&ad_mean) {
+            assert!((got - want).abs() <= 1e-4, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    #[ignore = "needs a CUDA GPU and a loadable libnccl.so"]
+    fn nccl_one_rank_reduces_on_the_device() {
+        check(1);
+    }
+
+    #[test]
+    #[ignore = "needs two CUDA GPUs and a loadable libnccl.so"]
+    fn nccl_two_ranks_average_on_the_device() {
+        let gpus = CudaContext::device_count().unwrap_or(0);
+        if gpus < 2 {
+            eprintln!("skipped: {gpus} GPU(s)");
+            return;
+        }
+        check(2);
+    }
+
+    #[test]
+    #[ignore = "needs a CUDA GPU and a loadable libnccl.so"]
+    fn nccl_refuses_a_cpu_bucket() {
+        let mut out = on_gpus(1, |mut nccl, _| {
+            let cpu =
+                Tensor::<1>::from_data(TensorData::new(vec![1.0f32; 4], [4]), &Device::flex());
+            let err = nccl.all_reduce_mean(vec![cpu]).unwrap_err().to_string();
+            let again = nccl.barrier().unwrap_err().to_string();
+            (err, again)
+        });
+        let (err, again) = out.remove(0);
+        assert!(err.contains("not a CUDA tensor"), "{err}");
+        assert!(again.contains("failed earlier"), "{again}");
     }
 }

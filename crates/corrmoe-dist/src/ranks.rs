@@ -148,7 +148,11 @@ fn check_flags(flags: &LaunchFlags) -> Result<(), DistError> {
         return Err(bad("nproc-per-node", "0".into(), "must be at least 1"));
     }
     if flags.master_port == Some(0) {
-        return Err(bad("master-port", "0".into(), "must be a fixed port (1-65535) every node can name"));
+        return Err(bad(
+            "master-port",
+            "0".into(),
+            "must be a fixed port (1-65535) every node can name",
+        ));
     }
     if let Some(addr) = &flags.master_addr
         && addr.trim().is_empty()
@@ -237,7 +241,10 @@ fn slurm_worker(flags: &LaunchFlags, env: &Env) -> Result<LaunchPlan, DistError>
     let nnodes = slurm_nnodes(env)?.unwrap_or(1).max(1);
     let node_rank = env.usize("SLURM_NODEID")?.unwrap_or(0);
     if node_rank >= nnodes {
-        return Err(env.invalid("SLURM_NODEID", &format!("must be below the node count {nnodes}")));
+        return Err(env.invalid(
+            "SLURM_NODEID",
+            &format!("must be below the node count {nnodes}"),
+        ));
     }
     let nproc_per_node = world_size.div_ceil(nnodes);
     let (master_addr, master_port) = master_from(flags, env, nnodes, true)?;
@@ -331,8 +338,9 @@ fn master_from(
     let addr = match (&flags.master_addr, env.get("MASTER_ADDR")) {
         (Some(a), _) => a.clone(),
         (None, Some(a)) => a,
-        (None, None) if slurm && nnodes > 1 => slurm_first_host(env)?
-            .unwrap_or_else(|| DEFAULT_MASTER_ADDR.into()),
+        (None, None) if slurm && nnodes > 1 => {
+            slurm_first_host(env)?.unwrap_or_else(|| DEFAULT_MASTER_ADDR.into())
+        }
         (None, None) => DEFAULT_MASTER_ADDR.into(),
     };
     let port = match flags.master_port {
@@ -538,7 +546,11 @@ mod tests {
         assert_eq!(plan.source, Source::Default);
         assert_eq!((plan.nnodes, plan.node_rank, plan.world_size), (1, 0, 2));
         assert_eq!(plan.master(), "127.0.0.1:29500");
-        let ranks: Vec<_> = plan.workers.iter().map(|w| (w.rank, w.local_rank)).collect();
+        let ranks: Vec<_> = plan
+            .workers
+            .iter()
+            .map(|w| (w.rank, w.local_rank))
+            .collect();
         assert_eq!(ranks, vec![(0, 0), (1, 1)]);
         // No GPU: the caller passes 0 or 1; still one worker.
         let cpu = plan_launch(&LaunchFlags::default(), env(&[]), 0).unwrap();
@@ -580,7 +592,10 @@ mod tests {
             ..Default::default()
         };
         let plan = plan_launch(&flags, &e, 8).unwrap();
-        assert_eq!((plan.mode, plan.world_size, plan.workers.len()), (Mode::Spawn, 2, 2));
+        assert_eq!(
+            (plan.mode, plan.world_size, plan.workers.len()),
+            (Mode::Spawn, 2, 2)
+        );
         // The address flag is absent, so MASTER_ADDR still fills it; the port flag wins.
         assert_eq!(plan.master(), "10.0.0.9:5000");
     }
@@ -598,7 +613,10 @@ mod tests {
             ("SLURM_NTASKS", "2"),
         ]);
         let plan = plan_launch(&LaunchFlags::default(), e, 1).unwrap();
-        assert_eq!((plan.mode, plan.source), (Mode::InProcess, Source::Torchrun));
+        assert_eq!(
+            (plan.mode, plan.source),
+            (Mode::InProcess, Source::Torchrun)
+        );
         assert_eq!(
             plan.workers,
             vec![WorkerRank {
@@ -607,7 +625,10 @@ mod tests {
                 world_size: 8
             }]
         );
-        assert_eq!((plan.nnodes, plan.node_rank, plan.nproc_per_node), (2, 1, 4));
+        assert_eq!(
+            (plan.nnodes, plan.node_rank, plan.nproc_per_node),
+            (2, 1, 4)
+        );
         assert_eq!(plan.master(), "host-a:29600");
     }
 
@@ -624,12 +645,11 @@ mod tests {
         assert!(err.to_string().starts_with("LOCAL_RANK="), "{err}");
         let e = env(&[("RANK", "x"), ("WORLD_SIZE", "2")]);
         let err = plan_launch(&LaunchFlags::default(), e, 1).unwrap_err();
-        assert!(err.to_string().contains("not a non-negative integer"), "{err}");
-        let e = env(&[
-            ("RANK", "0"),
-            ("WORLD_SIZE", "1"),
-            ("MASTER_PORT", "99999"),
-        ]);
+        assert!(
+            err.to_string().contains("not a non-negative integer"),
+            "{err}"
+        );
+        let e = env(&[("RANK", "0"), ("WORLD_SIZE", "1"), ("MASTER_PORT", "99999")]);
         let err = plan_launch(&LaunchFlags::default(), e, 1).unwrap_err();
         assert!(err.to_string().starts_with("MASTER_PORT="), "{err}");
     }
@@ -655,7 +675,10 @@ mod tests {
                 world_size: 8
             }]
         );
-        assert_eq!((plan.nnodes, plan.node_rank, plan.nproc_per_node), (2, 1, 4));
+        assert_eq!(
+            (plan.nnodes, plan.node_rank, plan.nproc_per_node),
+            (2, 1, 4)
+        );
         assert_eq!(plan.master_addr, "gpu07");
         assert_eq!(plan.master_port, 15000 + (123456 % 20000) as u16);
     }
@@ -761,7 +784,10 @@ mod tests {
             expand_nodelist("r[1-2]-n[1,3]x").unwrap(),
             ["r1-n1x", "r1-n3x", "r2-n1x", "r2-n3x"]
         );
-        assert_eq!(expand_nodelist("a,b[0009-0010]").unwrap(), ["a", "b0009", "b0010"]);
+        assert_eq!(
+            expand_nodelist("a,b[0009-0010]").unwrap(),
+            ["a", "b0009", "b0010"]
+        );
         for bad in ["gpu[01-", "gpu]1", "gpu[a-b]", "gpu[4-2]", "", "x[[1]]"] {
             assert!(expand_nodelist(bad).is_err(), "{bad:?} should not parse");
         }

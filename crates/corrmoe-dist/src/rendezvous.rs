@@ -110,7 +110,10 @@ impl Rendezvous {
         Self::join_inner(config, Some(server))
     }
 
-    fn join_inner(config: RendezvousConfig, server: Option<StoreServer>) -> Result<Self, DistError> {
+    fn join_inner(
+        config: RendezvousConfig,
+        server: Option<StoreServer>,
+    ) -> Result<Self, DistError> {
         let start = Instant::now();
         let (rank, world) = (config.rank, config.world_size);
         let addr = config.endpoint();
@@ -291,7 +294,9 @@ pub struct StoreServer {
 
 impl std::fmt::Debug for StoreServer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("StoreServer").field("addr", &self.addr).finish()
+        f.debug_struct("StoreServer")
+            .field("addr", &self.addr)
+            .finish()
     }
 }
 
@@ -491,7 +496,10 @@ async fn read_frame_async(socket: &mut tokio::net::TcpStream) -> io::Result<Vec<
     socket.read_exact(&mut len).await?;
     let len = u32::from_le_bytes(len) as usize;
     if len > MAX_FRAME {
-        return Err(io::Error::new(io::ErrorKind::InvalidData, "frame too large"));
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            "frame too large",
+        ));
     }
     let mut body = vec![0u8; len];
     socket.read_exact(&mut body).await?;
@@ -705,7 +713,10 @@ fn read_frame(stream: &mut TcpStream) -> io::Result<Vec<u8>> {
     stream.read_exact(&mut len)?;
     let len = u32::from_le_bytes(len) as usize;
     if len > MAX_FRAME {
-        return Err(io::Error::new(io::ErrorKind::InvalidData, "frame too large"));
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidData,
+            "frame too large",
+        ));
     }
     let mut body = vec![0u8; len];
     stream.read_exact(&mut body)?;
@@ -740,10 +751,12 @@ impl<'a> Reader<'a> {
         self.take(1).map(|b| b[0])
     }
     fn u32(&mut self) -> Option<u32> {
-        self.take(4).map(|b| u32::from_le_bytes(b.try_into().unwrap()))
+        self.take(4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap()))
     }
     fn u64(&mut self) -> Option<u64> {
-        self.take(8).map(|b| u64::from_le_bytes(b.try_into().unwrap()))
+        self.take(8)
+            .map(|b| u64::from_le_bytes(b.try_into().unwrap()))
     }
     fn bytes(&mut self) -> Option<&'a [u8]> {
         let n = self.u32()? as usize;
@@ -888,16 +901,29 @@ mod tests {
     }
 
     #[test]
-    fn get_times_out_naming_the_key_and_duplicates_are_refused() {
+    fn get_times_out_naming_the_key() {
         let (server, port) = loopback_store();
-        let mut rdzv = Rendezvous::join_hosting(server, config(port, 0, 1, Duration::from_millis(200)))
-            .unwrap();
+        let mut rdzv =
+            Rendezvous::join_hosting(server, config(port, 0, 1, Duration::from_millis(200)))
+                .unwrap();
         let err = rdzv.get("never").unwrap_err().to_string();
         assert!(err.contains("key \"never\", which nobody set"), "{err}");
-        let dup = Rendezvous::join(config(port, 0, 1, Duration::from_millis(200)))
+    }
+
+    #[test]
+    fn a_rank_joining_twice_is_refused() {
+        let (server, port) = loopback_store();
+        let t = Duration::from_secs(2);
+        let first = thread::spawn(move || Rendezvous::join(config(port, 1, 2, t)).map(|_| ()));
+        // Let the first rank 1 announce itself before the impostor.
+        thread::sleep(Duration::from_millis(300));
+        let dup = Rendezvous::join(config(port, 1, 2, t))
             .unwrap_err()
             .to_string();
-        assert!(dup.contains("rank 0 joined twice"), "{dup}");
+        assert!(dup.contains("rank 1 joined twice"), "{dup}");
+        let host = Rendezvous::join_hosting(server, config(port, 0, 2, t)).unwrap();
+        first.join().unwrap().unwrap();
+        drop(host);
     }
 
     #[test]

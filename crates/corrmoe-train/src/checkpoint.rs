@@ -75,7 +75,8 @@ fn encode<S: Serialize>(state: &S, sections: &[(&str, &[u8])]) -> Vec<u8> {
             .collect(),
     };
     let header = serde_json::to_vec(&header).expect("checkpoint state serialises");
-    let mut out = Vec::with_capacity(header.len() + sections.iter().map(|s| s.1.len()).sum::<usize>() + 48);
+    let mut out =
+        Vec::with_capacity(header.len() + sections.iter().map(|s| s.1.len()).sum::<usize>() + 48);
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
     out.extend_from_slice(&header);
@@ -91,7 +92,10 @@ fn encode<S: Serialize>(state: &S, sections: &[(&str, &[u8])]) -> Vec<u8> {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     fs::create_dir_all(dir).map_err(io(dir))?;
-    let name = path.file_name().map(|n| n.to_string_lossy()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let written = (|| {
         let mut f = File::create(&tmp)?;
@@ -119,7 +123,10 @@ pub fn load<S: DeserializeOwned>(path: &Path) -> Result<Checkpoint<S>> {
     let p = || path.to_path_buf();
     if bytes.len() < MAGIC.len() + 8 + 32 {
         return Err(if bytes.starts_with(&MAGIC[..bytes.len().min(8)]) {
-            CheckpointError::Truncated { path: p(), len: bytes.len() }
+            CheckpointError::Truncated {
+                path: p(),
+                len: bytes.len(),
+            }
         } else {
             CheckpointError::NotACheckpoint { path: p() }
         });
@@ -130,24 +137,37 @@ pub fn load<S: DeserializeOwned>(path: &Path) -> Result<Checkpoint<S>> {
     let header_len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
     let body_end = bytes.len() - 32;
     if 16 + header_len > body_end {
-        return Err(CheckpointError::Truncated { path: p(), len: bytes.len() });
+        return Err(CheckpointError::Truncated {
+            path: p(),
+            len: bytes.len(),
+        });
     }
     if Sha256::digest(&bytes[..body_end]).as_slice() != &bytes[body_end..] {
         return Err(CheckpointError::Corrupted { path: p() });
     }
-    let header: Header<S> = serde_json::from_slice(&bytes[16..16 + header_len])
-        .map_err(|e| CheckpointError::Header { path: p(), detail: e.to_string() })?;
+    let header: Header<S> = serde_json::from_slice(&bytes[16..16 + header_len]).map_err(|e| {
+        CheckpointError::Header {
+            path: p(),
+            detail: e.to_string(),
+        }
+    })?;
     let mut offset = 16 + header_len;
     let mut sections = Vec::new();
     for (name, len) in header.sections {
         let end = offset + len as usize;
         if end > body_end {
-            return Err(CheckpointError::Truncated { path: p(), len: bytes.len() });
+            return Err(CheckpointError::Truncated {
+                path: p(),
+                len: bytes.len(),
+            });
         }
         sections.push((name, bytes[offset..end].to_vec()));
         offset = end;
     }
-    Ok(Checkpoint { state: header.state, sections })
+    Ok(Checkpoint {
+        state: header.state,
+        sections,
+    })
 }
 
 /// The checkpoint directory of a run and its rotation policy.
@@ -180,7 +200,11 @@ impl Checkpoints {
             .flatten()
             .filter_map(|e| {
                 let name = e.file_name().to_string_lossy().into_owned();
-                let it = name.strip_prefix(PREFIX)?.strip_suffix(SUFFIX)?.parse().ok()?;
+                let it = name
+                    .strip_prefix(PREFIX)?
+                    .strip_suffix(SUFFIX)?
+                    .parse()
+                    .ok()?;
                 Some((it, e.path()))
             })
             .collect();
@@ -193,7 +217,12 @@ impl Checkpoints {
     }
 
     /// Save the checkpoint of `iteration`, then drop all but the newest `keep_last`.
-    pub fn save<S: Serialize>(&self, iteration: u64, state: &S, sections: &[(&str, &[u8])]) -> Result<PathBuf> {
+    pub fn save<S: Serialize>(
+        &self,
+        iteration: u64,
+        state: &S,
+        sections: &[(&str, &[u8])],
+    ) -> Result<PathBuf> {
         let path = self.path_for(iteration);
         save(&path, state, sections)?;
         let all = self.list();
@@ -203,7 +232,11 @@ impl Checkpoints {
         Ok(path)
     }
 
-    pub fn save_best<S: Serialize>(&self, state: &S, sections: &[(&str, &[u8])]) -> Result<PathBuf> {
+    pub fn save_best<S: Serialize>(
+        &self,
+        state: &S,
+        sections: &[(&str, &[u8])],
+    ) -> Result<PathBuf> {
         let path = self.best_path();
         save(&path, state, sections)?;
         Ok(path)
@@ -217,6 +250,10 @@ pub fn resolve(path: &Path, best: bool) -> std::result::Result<PathBuf, String> 
         return Ok(path.to_path_buf());
     }
     let ck = Checkpoints::new(path, 1);
-    let found = if best { Some(ck.best_path()).filter(|p| p.is_file()) } else { ck.latest() };
+    let found = if best {
+        Some(ck.best_path()).filter(|p| p.is_file())
+    } else {
+        ck.latest()
+    };
     found.ok_or_else(|| format!("{}: no checkpoint found (neither a checkpoint file nor a run directory with checkpoints/)", path.display()))
 }

@@ -233,8 +233,11 @@ fn pair_label(index: usize, item: &EvalItem) -> String {
     }
 }
 
+/// Point lists in the geometry crate's form.
+type Points = Vec<[f64; 2]>;
+
 /// The correspondences of a batch of one as `(x1, x2)` point lists.
-fn points(batch: &Batch) -> Result<(Vec<[f64; 2]>, Vec<[f64; 2]>)> {
+fn points(batch: &Batch) -> Result<(Points, Points)> {
     ensure!(
         batch.b == 1,
         "evaluation expects batches of one pair, got {}",
@@ -298,7 +301,7 @@ fn ransac_pose(
     mask: &[bool],
     params: &RansacParams,
 ) -> Option<Pose> {
-    let (q1, q2): (Vec<[f64; 2]>, Vec<[f64; 2]>) = p1
+    let (q1, q2): (Points, Points) = p1
         .iter()
         .zip(p2)
         .zip(mask)

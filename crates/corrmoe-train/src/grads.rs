@@ -10,7 +10,7 @@ fn parameters<M: Module>(model: &M) -> Vec<(ParamId, Vec<usize>)> {
     struct Collect(Vec<(ParamId, Vec<usize>)>);
     impl ModuleVisitor for Collect {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.0.push((param.id, param.shape().dims.to_vec()));
+            self.0.push((param.id, param.shape().to_vec()));
         }
     }
     let mut c = Collect(Vec::new());
@@ -34,7 +34,11 @@ pub struct Buckets {
 }
 
 impl Buckets {
-    pub fn flatten<M: Module>(model: &M, grads: &mut GradientsParams, bucket_elems: usize) -> (Self, Vec<Tensor<1>>) {
+    pub fn flatten<M: Module>(
+        model: &M,
+        grads: &mut GradientsParams,
+        bucket_elems: usize,
+    ) -> (Self, Vec<Tensor<1>>) {
         let mut layout: Vec<Vec<(ParamId, Vec<usize>)>> = vec![Vec::new()];
         let mut tensors: Vec<Vec<Tensor<1>>> = vec![Vec::new()];
         let mut fill = 0usize;
@@ -57,7 +61,11 @@ impl Buckets {
             layout.last_mut().unwrap().push((id, dims));
             tensors.last_mut().unwrap().push(flat);
         }
-        let buckets = tensors.into_iter().filter(|t| !t.is_empty()).map(|t| Tensor::cat(t, 0)).collect();
+        let buckets = tensors
+            .into_iter()
+            .filter(|t| !t.is_empty())
+            .map(|t| Tensor::cat(t, 0))
+            .collect();
         layout.retain(|l| !l.is_empty());
         (Self { layout }, buckets)
     }
@@ -82,5 +90,8 @@ impl Buckets {
 
 /// Sum of squares of the buckets, on the device (`[1]`), for one readback with the loss.
 pub fn squared_norm(buckets: &[Tensor<1>]) -> Option<Tensor<1>> {
-    buckets.iter().map(|b| b.clone().powi_scalar(2).sum()).reduce(|a, b| a + b)
+    buckets
+        .iter()
+        .map(|b| b.clone().powi_scalar(2).sum())
+        .reduce(|a, b| a + b)
 }

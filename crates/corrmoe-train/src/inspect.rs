@@ -25,9 +25,14 @@ pub fn param_digest<M: Module>(model: &M) -> String {
             self.1.pop();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let values: Vec<f32> = param.val().into_data().convert::<f32>().try_into_vec().expect("f32");
+            let values: Vec<f32> = param
+                .val()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec()
+                .expect("f32");
             self.0.update(self.1.join(".").as_bytes());
-            for d in param.shape().dims {
+            for d in param.shape().to_vec() {
                 self.0.update((d as u64).to_le_bytes());
             }
             for v in values {
@@ -41,11 +46,18 @@ pub fn param_digest<M: Module>(model: &M) -> String {
 }
 
 /// The trainer state and the model of a checkpoint file, built on `device`.
-pub fn load_checkpoint_model(file: &Path, device: &Device) -> anyhow::Result<(TrainerState, CorrMoe)> {
+pub fn load_checkpoint_model(
+    file: &Path,
+    device: &Device,
+) -> anyhow::Result<(TrainerState, CorrMoe)> {
     let ck = checkpoint::load::<TrainerState>(file)?;
     let exp = Experiment::from_toml_str(&ck.state.config)
         .with_context(|| format!("{}: stored configuration", file.display()))?;
     let model = CorrMoe::new(&exp.model, device);
-    let model = load_model(model, ck.section("model").context("checkpoint has no model")?, file)?;
+    let model = load_model(
+        model,
+        ck.section("model").context("checkpoint has no model")?,
+        file,
+    )?;
     Ok((ck.state, model))
 }

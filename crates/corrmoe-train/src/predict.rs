@@ -23,5 +23,8 @@ pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> anyhow::Resul
     for (d, s) in e_hat.iter_mut().zip(e) {
         *d = f64::from(s);
     }
-    Ok(Prediction { e_hat, y_hat: host(out.y_hat)? })
+    Ok(Prediction {
+        e_hat,
+        y_hat: host(out.y_hat)?,
+    })
 }

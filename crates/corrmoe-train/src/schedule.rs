@@ -4,7 +4,10 @@ use corrmoe_config::{ModelConfig, TrainConfig};
 
 /// `lr * decay^floor(step / every)`.
 pub fn learning_rate(train: &TrainConfig, step: u64) -> f64 {
-    train.lr * train.lr_decay.powi((step / train.lr_decay_every.max(1)) as i32)
+    train.lr
+        * train
+            .lr_decay
+            .powi((step / train.lr_decay_every.max(1)) as i32)
 }
 
 /// The PMix probability, constant within an epoch: `p_start + (t / T)(p_end - p_start)`.

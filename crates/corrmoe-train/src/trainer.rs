@@ -13,7 +13,9 @@ use burn::prelude::*;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 use corrmoe_config::{DataSource, Experiment, Split, model_diff};
-use corrmoe_data::{Batch, EvalPairs, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_data::{
+    Batch, EvalPairs, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic,
+};
 use corrmoe_dist::Collective;
 use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
 use rand::SeedableRng;
@@ -22,12 +24,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Checkpoints};
 use crate::device::device;
-use crate::grads::{Buckets, squared_norm};
 use crate::eval::{Evaluation, evaluate};
+use crate::grads::{Buckets, squared_norm};
 use crate::loss::LossConfig;
 use crate::predict::predict;
-use crate::tensorboard::Tensorboard;
 use crate::schedule::{PmixSchedule, learning_rate};
+use crate::tensorboard::Tensorboard;
 
 /// What a checkpoint's header holds besides the model and optimizer records.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -53,11 +55,18 @@ pub struct RngState {
 
 impl RngState {
     fn of(rng: &ChaCha8Rng) -> Self {
-        Self { seed: rng.get_seed(), word_pos: rng.get_word_pos().to_string() }
+        Self {
+            seed: rng.get_seed(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
     }
     fn restore(&self) -> anyhow::Result<ChaCha8Rng> {
         let mut rng = ChaCha8Rng::from_seed(self.seed);
-        rng.set_word_pos(self.word_pos.parse().context("checkpoint rng word position")?);
+        rng.set_word_pos(
+            self.word_pos
+                .parse()
+                .context("checkpoint rng word position")?,
+        );
         Ok(rng)
     }
 }
@@ -83,7 +92,9 @@ pub struct TrainOutcome {
 pub fn min_points(exp: &Experiment) -> usize {
     let m = &exp.model;
     let kept = |n: usize| (n as f64 * m.prune_ratio) as usize;
-    (1..).find(|&n| n >= m.k[0] && kept(n) >= m.k[1] && kept(kept(n)) >= 8).expect("some n works")
+    (1..)
+        .find(|&n| n >= m.k[0] && kept(n) >= m.k[1] && kept(kept(n)) >= 8)
+        .expect("some n works")
 }
 
 /// The data a split of this experiment reads.
@@ -117,7 +128,10 @@ fn tensors(batch: &Batch, device: &Device) -> (Tensor<3>, Tensor<2>, Tensor<3>) 
     let (b, n) = (batch.b, batch.n);
     let xs = Tensor::from_data(TensorData::new(batch.xs.clone(), [b, n, 4]), device);
     let ys = Tensor::from_data(TensorData::new(batch.ys.clone(), [b, n]), device);
-    let virt = Tensor::from_data(TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]), device);
+    let virt = Tensor::from_data(
+        TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
+        device,
+    );
     (xs, ys, virt)
 }
 
@@ -142,27 +156,54 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     let mut state = TrainerState {
         iteration: 0,
         loader: LoaderState::default(),
-        rng: (0..world).map(|r| RngState::of(&ChaCha8Rng::seed_from_u64(t.seed ^ (0x9e37_79b9 * (r as u64 + 1))))).collect(),
+        rng: (0..world)
+            .map(|r| {
+                RngState::of(&ChaCha8Rng::seed_from_u64(
+                    t.seed ^ (0x9e37_79b9 * (r as u64 + 1)),
+                ))
+            })
+            .collect(),
         skipped_steps: 0,
         best: None,
         config: resolved.clone(),
     };
-    let resumed_from = if opts.resume { checkpoints.latest() } else { None };
+    let resumed_from = if opts.resume {
+        checkpoints.latest()
+    } else {
+        None
+    };
     if let Some(path) = &resumed_from {
         let ck = checkpoint::load::<TrainerState>(path)?;
-        let saved: Experiment = Experiment::from_toml_str(&ck.state.config)
-            .with_context(|| format!("{}: configuration stored in the checkpoint", path.display()))?;
+        let saved: Experiment = Experiment::from_toml_str(&ck.state.config).with_context(|| {
+            format!("{}: configuration stored in the checkpoint", path.display())
+        })?;
         let diff = model_diff(&saved.model, &exp.model);
         if !diff.is_empty() {
-            bail!("{}: cannot resume with a different model; changed keys: {}", path.display(), diff.join(", "));
+            bail!(
+                "{}: cannot resume with a different model; changed keys: {}",
+                path.display(),
+                diff.join(", ")
+            );
         }
-        model = load_model(model, ck.section("model").context("checkpoint has no model")?, path)?;
+        model = load_model(
+            model,
+            ck.section("model").context("checkpoint has no model")?,
+            path,
+        )?;
         optim = optim
-            .from_bytes(Bytes::from_bytes_vec(ck.section("optimizer").context("checkpoint has no optimizer")?.to_vec()))
+            .from_bytes(Bytes::from_bytes_vec(
+                ck.section("optimizer")
+                    .context("checkpoint has no optimizer")?
+                    .to_vec(),
+            ))
             .with_context(|| format!("{}: optimizer state", path.display()))?;
         state = ck.state;
         if state.rng.len() != world {
-            bail!("{}: written by {} workers, resumed with {world}", path.display(), state.rng.len());
+            bail!(
+                "{}: written by {} workers, resumed with {world}",
+                path.display(),
+                state.rng.len()
+            );
         }
     }
     let mut rng = state.rng[rank].restore()?;
@@ -186,9 +227,16 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         ess_start: t.ess_start,
         ess_margin: t.ess_margin,
     };
-    let stop_at = t.stop_after.map(|s| s.min(t.iterations)).unwrap_or(t.iterations);
+    let stop_at = t
+        .stop_after
+        .map(|s| s.min(t.iterations))
+        .unwrap_or(t.iterations);
     let bucket_elems = exp.dist.bucket_mb.max(1) * (1 << 20) / 4;
-    let val_source = if rank == 0 { source(exp, Split::Val)? } else { None };
+    let val_source = if rank == 0 {
+        source(exp, Split::Val)?
+    } else {
+        None
+    };
     let mut tb = if rank == 0 {
         let mut tb = Tensorboard::new(run_dir.join("tb"))?;
         tb.hparams(exp)?;
@@ -216,7 +264,11 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         let noise = if t.deterministic {
             PmixNoise::off()
         } else {
-            PmixSampler { p, alpha: exp.model.pmix.alpha }.sample(batch.b, &mut rng)
+            PmixSampler {
+                p,
+                alpha: exp.model.pmix.alpha,
+            }
+            .sample(batch.b, &mut rng)
         };
         let (xs, ys, virt) = tensors(&batch, &dev);
         let out = model.forward(xs, Some(ys), &noise);
@@ -234,7 +286,13 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         } else {
             stop_requested
         };
-        let checks = Tensor::cat(vec![loss.total.clone().inner(), squared_norm(&buckets).expect("gradients")], 0);
+        let checks = Tensor::cat(
+            vec![
+                loss.total.clone().inner(),
+                squared_norm(&buckets).expect("gradients"),
+            ],
+            0,
+        );
         let [loss_value, grad_sq]: [f32; 2] = scalars(checks).try_into().expect("two scalars");
         state.iteration += 1;
         let lr = learning_rate(t, state.iteration - 1);
@@ -248,7 +306,10 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                 state.iteration, state.skipped_steps
             );
         }
-        if let Some(tb) = tb.as_mut().filter(|_| state.iteration % t.log_every.max(1) == 0 || state.iteration == stop_at) {
+        if let Some(tb) = tb
+            .as_mut()
+            .filter(|_| state.iteration % t.log_every.max(1) == 0 || state.iteration == stop_at)
+        {
             let done = state.iteration - first;
             let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let eta = (t.iterations - state.iteration) as f64 / rate.max(1e-9);
@@ -262,14 +323,19 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             tb.scalar("train/lr", state.iteration, lr);
             tb.scalar("train/p_mix", state.iteration, p);
             tb.scalar("train/iterations_per_second", state.iteration, rate);
-            tb.scalar("train/skipped_steps", state.iteration, state.skipped_steps as f64);
+            tb.scalar(
+                "train/skipped_steps",
+                state.iteration,
+                state.skipped_steps as f64,
+            );
             tb.flush()?;
         }
         if state.iteration % t.val_every.max(1) == 0 || state.iteration == stop_at {
             if let (Some(val), Some(tb)) = (&val_source, tb.as_mut()) {
                 let eval_model = model.valid();
                 let pairs = EvalPairs::new(val.clone(), 2)?;
-                let evaluation = evaluate(pairs, &exp.eval, false, |b| predict(&eval_model, b, &plain))?;
+                let evaluation =
+                    evaluate(pairs, &exp.eval, false, |b| predict(&eval_model, b, &plain))?;
                 let metric = selected_metric(&evaluation, &t.select_metric);
                 log_validation(tb, &run_dir, state.iteration, &evaluation, metric)?;
                 if state.best.is_none_or(|(best, _)| metric > best) {
@@ -277,7 +343,10 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                     state.loader = loader.state();
                     state.rng[rank] = RngState::of(&rng);
                     save_best(&checkpoints, &state, &model, &optim)?;
-                    eprintln!("corrmoe: new best {} = {metric:.2} at iteration {}", t.select_metric, state.iteration);
+                    eprintln!(
+                        "corrmoe: new best {} = {metric:.2} at iteration {}",
+                        t.select_metric, state.iteration
+                    );
                 }
             }
             if world > 1 {
@@ -300,13 +369,26 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         }
         if stop_all && !finished {
             if rank == 0 {
-                eprintln!("corrmoe: stop requested; checkpoint written at iteration {}", state.iteration);
+                eprintln!(
+                    "corrmoe: stop requested; checkpoint written at iteration {}",
+                    state.iteration
+                );
             }
-            return Ok(TrainOutcome { run_dir, iteration: state.iteration, interrupted: true, last_checkpoint });
+            return Ok(TrainOutcome {
+                run_dir,
+                iteration: state.iteration,
+                interrupted: true,
+                last_checkpoint,
+            });
         }
     }
     let interrupted = state.iteration < t.iterations;
-    Ok(TrainOutcome { run_dir, iteration: state.iteration, interrupted, last_checkpoint })
+    Ok(TrainOutcome {
+        run_dir,
+        iteration: state.iteration,
+        interrupted,
+        last_checkpoint,
+    })
 }
 
 /// The losses and the per-layer expert usage of a logged step.
@@ -317,7 +399,11 @@ fn log_step(
     routing: &[Tensor<3, Int>],
     experts: usize,
 ) -> anyhow::Result<()> {
-    let mut terms: Vec<Tensor<1>> = loss.classification.iter().map(|c| c.clone().inner()).collect();
+    let mut terms: Vec<Tensor<1>> = loss
+        .classification
+        .iter()
+        .map(|c| c.clone().inner())
+        .collect();
     terms.push(loss.essential.clone().inner());
     terms.push(loss.total.clone().inner());
     let values = scalars(Tensor::cat(terms, 0));
@@ -328,13 +414,22 @@ fn log_step(
     tb.scalar("loss/total", step, f64::from(values[6]));
     let layers = routing.len() / 2;
     for (l, sel) in routing.iter().enumerate() {
-        let ids: Vec<i64> = sel.clone().into_data().convert::<i64>().try_into_vec().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let ids: Vec<i64> = sel
+            .clone()
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let mut counts = vec![0usize; experts];
         for &i in &ids {
             counts[i as usize] += 1;
         }
         for (e, c) in counts.iter().enumerate() {
-            let tag = format!("experts/stage{}_layer{}_expert{e}", l / layers.max(1) + 1, l % layers.max(1));
+            let tag = format!(
+                "experts/stage{}_layer{}_expert{e}",
+                l / layers.max(1) + 1,
+                l % layers.max(1)
+            );
             tb.scalar(&tag, step, *c as f64 / ids.len().max(1) as f64);
         }
     }
@@ -356,13 +451,23 @@ pub fn selected_metric(e: &Evaluation, name: &str) -> f64 {
 }
 
 /// Validation metrics to TensorBoard and one line of `metrics.jsonl`.
-fn log_validation(tb: &mut Tensorboard, run_dir: &Path, step: u64, e: &Evaluation, metric: f64) -> anyhow::Result<()> {
+fn log_validation(
+    tb: &mut Tensorboard,
+    run_dir: &Path,
+    step: u64,
+    e: &Evaluation,
+    metric: f64,
+) -> anyhow::Result<()> {
     let o = &e.direct.overall;
     for (i, th) in ["5", "10", "20"].iter().enumerate() {
         tb.scalar(&format!("val/auc{th}"), step, o.auc[i]);
         tb.scalar(&format!("val/map{th}"), step, o.map[i]);
     }
-    for (name, v) in [("precision", o.precision), ("recall", o.recall), ("f1", o.f1)] {
+    for (name, v) in [
+        ("precision", o.precision),
+        ("recall", o.recall),
+        ("f1", o.f1),
+    ] {
         if let Some(v) = v {
             tb.scalar(&format!("val/{name}"), step, v);
         }
@@ -371,17 +476,30 @@ fn log_validation(tb: &mut Tensorboard, run_dir: &Path, step: u64, e: &Evaluatio
     let line = serde_json::json!({ "iteration": step, "selected": metric, "val": o });
     use std::io::Write;
     let path = run_dir.join("metrics.jsonl");
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("{}", path.display()))?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("{}", path.display()))?;
     writeln!(f, "{line}").with_context(|| format!("{}", path.display()))?;
     eprintln!(
         "validation @ {step}: AUC@5/10/20 {:.2}/{:.2}/{:.2} | mAP@5/10/20 {:.2}/{:.2}/{:.2} | F1 {:.2}",
-        o.auc[0], o.auc[1], o.auc[2], o.map[0], o.map[1], o.map[2], o.f1.unwrap_or(f64::NAN)
+        o.auc[0],
+        o.auc[1],
+        o.auc[2],
+        o.map[0],
+        o.map[1],
+        o.map[2],
+        o.f1.unwrap_or(f64::NAN)
     );
     Ok(())
 }
 
 fn scalars<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec().expect("f32 values")
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec()
+        .expect("f32 values")
 }
 
 fn hms(secs: f64) -> String {
@@ -390,31 +508,62 @@ fn hms(secs: f64) -> String {
 }
 
 /// Every rank's RNG position reaches rank 0, which writes them all.
-fn gather_rng_states(state: &mut TrainerState, collective: &mut dyn Collective) -> anyhow::Result<()> {
+fn gather_rng_states(
+    state: &mut TrainerState,
+    collective: &mut dyn Collective,
+) -> anyhow::Result<()> {
     let world = collective.world_size();
     if world == 1 {
         return Ok(());
     }
     let mine = serde_json::to_vec(&state.rng[collective.rank()])?;
     for r in 0..world {
-        let bytes = collective.broadcast_bytes(r, if r == collective.rank() { mine.clone() } else { Vec::new() })?;
+        let bytes = collective.broadcast_bytes(
+            r,
+            if r == collective.rank() {
+                mine.clone()
+            } else {
+                Vec::new()
+            },
+        )?;
         state.rng[r] = serde_json::from_slice(&bytes).context("rng state of a peer")?;
     }
     Ok(())
 }
 
-fn sections(model: &CorrMoe, optim: &ModuleOptimizer) -> anyhow::Result<[(&'static str, Bytes); 2]> {
-    let model_bytes = model.clone().into_record().into_bytes().context("serialising the model")?;
+fn sections(
+    model: &CorrMoe,
+    optim: &ModuleOptimizer,
+) -> anyhow::Result<[(&'static str, Bytes); 2]> {
+    let model_bytes = model
+        .clone()
+        .into_record()
+        .into_bytes()
+        .context("serialising the model")?;
     let optim_bytes = optim.into_bytes().context("serialising the optimizer")?;
     Ok([("model", model_bytes), ("optimizer", optim_bytes)])
 }
 
-fn save(checkpoints: &Checkpoints, state: &TrainerState, model: &CorrMoe, optim: &ModuleOptimizer) -> anyhow::Result<PathBuf> {
+fn save(
+    checkpoints: &Checkpoints,
+    state: &TrainerState,
+    model: &CorrMoe,
+    optim: &ModuleOptimizer,
+) -> anyhow::Result<PathBuf> {
     let s = sections(model, optim)?;
-    Ok(checkpoints.save(state.iteration, state, &[(s[0].0, &s[0].1[..]), (s[1].0, &s[1].1[..])])?)
+    Ok(checkpoints.save(
+        state.iteration,
+        state,
+        &[(s[0].0, &s[0].1[..]), (s[1].0, &s[1].1[..])],
+    )?)
 }
 
-fn save_best(checkpoints: &Checkpoints, state: &TrainerState, model: &CorrMoe, optim: &ModuleOptimizer) -> anyhow::Result<PathBuf> {
+fn save_best(
+    checkpoints: &Checkpoints,
+    state: &TrainerState,
+    model: &CorrMoe,
+    optim: &ModuleOptimizer,
+) -> anyhow::Result<PathBuf> {
     let s = sections(model, optim)?;
     Ok(checkpoints.save_best(state, &[(s[0].0, &s[0].1[..]), (s[1].0, &s[1].1[..])])?)
 }
@@ -423,27 +572,45 @@ fn save_best(checkpoints: &Checkpoints, state: &TrainerState, model: &CorrMoe, o
 pub fn load_model(model: CorrMoe, bytes: &[u8], path: &Path) -> anyhow::Result<CorrMoe> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
         .with_context(|| format!("{}: model record", path.display()))?;
-    model.try_load_record(record).with_context(|| format!("{}: model does not match the configuration", path.display()))
+    model
+        .try_load_record(record)
+        .with_context(|| format!("{}: model does not match the configuration", path.display()))
 }
 
 /// Create the run directory and write `config.resolved.toml` once; a resume with a different
 /// model is refused by the caller, a fresh start in a directory holding checkpoints is refused
 /// here (it would mix two runs).
-fn prepare_run_dir(dir: &Path, resolved: &str, exp: &Experiment, resume: bool, rank: usize) -> anyhow::Result<()> {
+fn prepare_run_dir(
+    dir: &Path,
+    resolved: &str,
+    exp: &Experiment,
+    resume: bool,
+    rank: usize,
+) -> anyhow::Result<()> {
     let cfg_path = dir.join("config.resolved.toml");
     if !resume && Checkpoints::new(dir, 1).latest().is_some() {
-        bail!("{}: holds checkpoints of an earlier run; pass --resume to continue it or choose another run.dir", dir.display());
+        bail!(
+            "{}: holds checkpoints of an earlier run; pass --resume to continue it or choose another run.dir",
+            dir.display()
+        );
     }
     if rank != 0 {
         return Ok(());
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("creating run directory {}", dir.display()))?;
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("creating run directory {}", dir.display()))?;
     if resume && cfg_path.is_file() {
-        let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?;
-        let saved = Experiment::from_toml_str(&text).with_context(|| format!("{}", cfg_path.display()))?;
+        let text = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("reading {}", cfg_path.display()))?;
+        let saved =
+            Experiment::from_toml_str(&text).with_context(|| format!("{}", cfg_path.display()))?;
         let diff = model_diff(&saved.model, &exp.model);
         if !diff.is_empty() {
-            bail!("{}: cannot resume with a different model; changed keys: {}", cfg_path.display(), diff.join(", "));
+            bail!(
+                "{}: cannot resume with a different model; changed keys: {}",
+                cfg_path.display(),
+                diff.join(", ")
+            );
         }
         return Ok(());
     }
