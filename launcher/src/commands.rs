@@ -1,24 +1,21 @@
 //! The subcommands: each resolves its inputs, calls the library crates and reports.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, bail};
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
 use corrmoe_data::{EvalPairs, Source, SyntheticParams, synthetic, write_dump};
-use corrmoe_dist::Solo;
 use corrmoe_model::CorrMoe;
 use corrmoe_train::checkpoint;
 use corrmoe_train::device::device;
 use corrmoe_train::eval;
 use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
 use corrmoe_train::predict::predict;
-use corrmoe_train::trainer::{TrainOptions, min_points, train as run_training};
+use corrmoe_train::trainer::min_points;
 
-use crate::RunArgs;
+use crate::{RunArgs, launch};
 
 /// `--device` is one more override, applied last.
 fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
@@ -32,19 +29,13 @@ fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
 pub fn train(args: &RunArgs) -> anyhow::Result<()> {
     let path = args.experiment.as_ref().expect("checked by the caller");
     let exp = Experiment::load(path, &overrides(&args.set, &args.device))?;
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))
-            .context("installing signal handlers")?;
+    let stop = launch::stop_on_signals()?;
+    let Some(outcome) = launch::run(&exp, args, stop)? else {
+        return Ok(());
+    };
+    if outcome.rank != 0 {
+        return Ok(());
     }
-    let outcome = run_training(
-        &exp,
-        TrainOptions {
-            resume: args.resume,
-            collective: Box::new(Solo),
-            stop,
-        },
-    )?;
     let dir = outcome.run_dir.display();
     if outcome.interrupted {
         eprintln!(

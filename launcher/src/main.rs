@@ -3,6 +3,8 @@
 
 mod bench;
 mod commands;
+mod launch;
+mod supervise;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +39,8 @@ pub struct RunArgs {
     /// Continue the run in `run.dir` from its latest checkpoint.
     #[arg(long)]
     pub resume: bool,
+    #[command(flatten)]
+    pub launch: launch::LaunchArgs,
 }
 
 #[derive(Subcommand)]

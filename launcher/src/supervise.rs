@@ -10,6 +10,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, Instant};
 
@@ -37,6 +38,9 @@ pub struct WorkerSpec {
     pub env: Vec<(OsString, OsString)>,
     /// SIGTERM to SIGKILL.
     pub grace: Duration,
+    /// Set by the launcher's SIGTERM/SIGUSR1 handler: passed on to the workers once (they write
+    /// a checkpoint and exit 0) and no restart follows.
+    pub stop: Arc<AtomicBool>,
 }
 
 impl WorkerSpec {
@@ -52,6 +56,7 @@ impl WorkerSpec {
             restart_args: Vec::new(),
             env: Vec::new(),
             grace: DEFAULT_GRACE,
+            stop: Arc::new(AtomicBool::new(false)),
         })
     }
 }
@@ -84,7 +89,9 @@ pub fn supervise(
                 ));
                 return Ok(status);
             }
-            Outcome::Failed { rank, status } if restart < max_restarts => {
+            Outcome::Failed { rank, status }
+                if restart < max_restarts && !spec.stop.load(Ordering::Relaxed) =>
+            {
                 restart += 1;
                 log.note(&format!(
                     "rank {rank} {}; restart {restart} of {max_restarts} from the latest checkpoint",
@@ -160,7 +167,13 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
 
     let mut failed: Option<(usize, ExitStatus)> = None;
     let mut last_ok = None;
+    let mut forwarded = false;
     while failed.is_none() && workers.iter().any(|w| w.status.is_none()) {
+        if !forwarded && spec.stop.load(Ordering::Relaxed) {
+            log.note("stop requested; passing SIGTERM to the workers");
+            signal(&mut workers, libc::SIGTERM);
+            forwarded = true;
+        }
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
             if let Some(status) = w.child.try_wait().context("waiting for a worker")? {
                 w.status = Some(status);
@@ -224,14 +237,16 @@ fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) 
         .with_context(|| format!("starting rank {} ({})", rank.rank, spec.program.display()))
 }
 
+/// `sig` to every worker still running.
+fn signal(workers: &mut [Worker], sig: libc::c_int) {
+    for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+        // SAFETY: still unreaped, so the pid cannot have been reused.
+        unsafe { libc::kill(w.child.id() as libc::pid_t, sig) };
+    }
+}
+
 /// SIGTERM to every running worker, SIGKILL to those still running after `grace`, then reap.
 fn stop(workers: &mut [Worker], grace: Duration, log: &Log) {
-    let signal_all = |workers: &mut [Worker], sig| {
-        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
-            // Still unreaped, so the pid cannot have been reused.
-            unsafe { libc::kill(w.child.id() as libc::pid_t, sig) };
-        }
-    };
     let poll = |workers: &mut [Worker]| {
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
             if let Ok(Some(status)) = w.child.try_wait() {
@@ -243,7 +258,7 @@ fn stop(workers: &mut [Worker], grace: Duration, log: &Log) {
     if poll(workers) {
         return;
     }
-    signal_all(workers, libc::SIGTERM);
+    signal(workers, libc::SIGTERM);
     let deadline = Instant::now() + grace;
     while Instant::now() < deadline {
         if poll(workers) {
@@ -260,7 +275,7 @@ fn stop(workers: &mut [Worker], grace: Duration, log: &Log) {
         "ranks {stubborn:?} ignored SIGTERM for {:.1}s; sending SIGKILL",
         grace.as_secs_f64()
     ));
-    signal_all(workers, libc::SIGKILL);
+    signal(workers, libc::SIGKILL);
     for w in workers.iter_mut().filter(|w| w.status.is_none()) {
         w.status = w.child.wait().ok();
     }
@@ -369,6 +384,7 @@ mod tests {
             restart_args: vec!["--resume".into()],
             env: vec![("CORRMOE_TEST_EXTRA".into(), "x".into())],
             grace: Duration::from_secs(5),
+            stop: Arc::new(AtomicBool::new(false)),
         }
     }
 

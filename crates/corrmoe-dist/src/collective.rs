@@ -31,6 +31,11 @@ pub trait Collective: Send {
     /// `root`'s bytes on every rank (the others' `bytes` are ignored): seeds, checksums, a
     /// decision taken on rank 0.
     fn broadcast_bytes(&mut self, root: usize, bytes: Vec<u8>) -> Result<Vec<u8>, DistError>;
+    /// Time spent so far moving gradients (all-reduce calls, less any wait for the inputs to be
+    /// computed): what data parallelism adds to a step.
+    fn busy(&self) -> Duration {
+        Duration::ZERO
+    }
 }
 
 /// The world of one: every collective is the identity.
@@ -128,8 +133,9 @@ pub struct TcpRing {
     timeout: Duration,
     seq: u64,
     broken: Option<String>,
+    busy: Duration,
     // Kept so that rank 0's store outlives everyone's use of it; see `Rendezvous`.
-    _rendezvous: Rendezvous,
+    rendezvous: Rendezvous,
 }
 
 impl std::fmt::Debug for TcpRing {
@@ -191,14 +197,15 @@ impl TcpRing {
             timeout,
             seq: 0,
             broken: None,
-            _rendezvous: rdzv,
+            busy: Duration::ZERO,
+            rendezvous: rdzv,
         };
         // Say who we are to the right; check that the left is who it should be.
         send_frame(&mut right, OP_HELLO, 0, world as u64, &[])
             .map_err(|e| ring.peer_err(right_rank, OP_HELLO, e))?;
         let mut empty = [];
         ring.recv_exact(OP_HELLO, world as u64, &mut empty)?;
-        ring._rendezvous.barrier("ring")?;
+        ring.rendezvous.barrier("ring")?;
         Ok(ring)
     }
 
@@ -224,6 +231,7 @@ impl TcpRing {
         if self.broken.is_none() {
             self.broken = Some(e.to_string());
         }
+        self.rendezvous.abandon();
         Err(e)
     }
 
@@ -426,13 +434,20 @@ impl Collective for TcpRing {
                 Ok(d) => d,
                 Err(e) => return self.fail(e),
             };
-            if let Err(e) = self.all_reduce_slice(&mut data) {
+            let start = Instant::now();
+            let reduced = self.all_reduce_slice(&mut data);
+            self.busy += start.elapsed();
+            if let Err(e) = reduced {
                 return self.fail(e);
             }
             let len = data.len();
             out.push(Tensor::from_data(TensorData::new(data, [len]), &device));
         }
         Ok(out)
+    }
+
+    fn busy(&self) -> Duration {
+        self.busy
     }
 
     fn barrier(&mut self) -> Result<(), DistError> {

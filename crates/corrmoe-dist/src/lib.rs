@@ -19,3 +19,16 @@ pub use error::{DistError, Secs};
 pub use nccl::Nccl;
 pub use ranks::{LaunchFlags, LaunchPlan, Mode, Source, WorkerRank, plan_launch};
 pub use rendezvous::{Rendezvous, RendezvousConfig, StoreServer};
+
+/// CUDA devices this process can see (0 without the `cuda` feature or without a driver): the
+/// default number of workers on a node.
+pub fn visible_gpus() -> usize {
+    #[cfg(feature = "cuda")]
+    {
+        cudarc::driver::CudaContext::device_count().map_or(0, |n| n.max(0) as usize)
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        0
+    }
+}

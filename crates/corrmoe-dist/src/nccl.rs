@@ -25,9 +25,10 @@ use std::time::{Duration, Instant};
 use burn::backend::Cube;
 use burn::tensor::{DType, Tensor};
 use burn_cubecl::CubeBackend;
-use burn_cubecl::cubecl::{self, Runtime};
+use burn_cubecl::cubecl;
 use burn_cubecl::tensor::CubeTensor;
 use cudarc::driver::{CudaContext, CudaSlice, CudaStream, DevicePtr, DevicePtrMut};
+use cubecl_runtime::runtime::Runtime;
 use cudarc::nccl::{result as nccl, sys};
 
 use crate::collective::Collective;
@@ -46,8 +47,9 @@ pub struct Nccl {
     ctx: Arc<CudaContext>,
     timeout: Duration,
     broken: Option<String>,
+    busy: Duration,
     // Kept so that rank 0's store outlives everyone's use of it; see `Rendezvous`.
-    _rendezvous: Rendezvous,
+    rendezvous: Rendezvous,
 }
 
 // SAFETY: the communicator is a handle NCCL lets any thread use, one call at a time; `&mut self`
@@ -133,7 +135,8 @@ impl Nccl {
             ctx,
             timeout,
             broken: None,
-            _rendezvous: rdzv,
+            busy: Duration::ZERO,
+            rendezvous: rdzv,
         })
     }
 
@@ -151,6 +154,7 @@ impl Nccl {
         if self.broken.is_none() {
             self.broken = Some(e.to_string());
         }
+        self.rendezvous.abandon();
         Err(e)
     }
 
@@ -293,6 +297,7 @@ impl Nccl {
             .sync()
             .map_err(|e| self.device_err("burn device sync", format!("{e:?}")))?;
         self.bind()?;
+        let start = Instant::now();
         nccl::group_start().map_err(|e| self.device_err("ncclGroupStart", format!("{e:?}")))?;
         for (n, src, dst, _, _) in &pairs {
             if *n == 0 {
@@ -318,6 +323,7 @@ impl Nccl {
         }
         nccl::group_end().map_err(|e| self.device_err("ncclGroupEnd", format!("{e:?}")))?;
         self.wait("ncclAllReduce")?;
+        self.busy += start.elapsed();
         drop(pairs);
         Ok(outs)
     }
@@ -426,6 +432,10 @@ impl Collective for Nccl {
             Ok(v) => Ok(v),
             Err(e) => self.fail(e),
         }
+    }
+
+    fn busy(&self) -> Duration {
+        self.busy
     }
 
     fn barrier(&mut self) -> Result<(), DistError> {

@@ -72,6 +72,8 @@ pub struct Rendezvous {
     client: StoreClient,
     server: Option<StoreServer>,
     barriers: HashMap<String, u64>,
+    /// The group failed: leave without waiting for the others' goodbyes.
+    abandoned: bool,
 }
 
 impl std::fmt::Debug for Rendezvous {
@@ -165,6 +167,7 @@ impl Rendezvous {
             client,
             server,
             barriers: HashMap::new(),
+            abandoned: false,
         })
     }
 
@@ -179,6 +182,12 @@ impl Rendezvous {
     /// `host:port` of the store.
     pub fn addr(&self) -> &str {
         &self.client.addr
+    }
+
+    /// Marks the group as failed (a collective broke): dropping this no longer waits for the
+    /// other ranks to say goodbye, so a worker whose peer died exits at once.
+    pub fn abandon(&mut self) {
+        self.abandoned = true;
     }
 
     /// The rendezvous timeout.
@@ -249,7 +258,7 @@ impl Drop for Rendezvous {
     fn drop(&mut self) {
         let rank = self.config.rank;
         let _ = self.client.set(&format!("left/{rank}"), b"");
-        if self.server.is_some() {
+        if self.server.is_some() && !self.abandoned {
             let keys: Vec<String> = (0..self.config.world_size)
                 .map(|r| format!("left/{r}"))
                 .collect();

@@ -69,17 +69,19 @@ impl ModuleVisitor for GradProbe<'_> {
 
 fn params_without_gradient(gate: Gate, top_k: usize) -> (usize, Vec<String>) {
     let device = Device::flex().autodiff();
+    // A seeded initialisation and a batch large enough that every expert is routed some samples.
+    device.seed(11);
     let cfg = corrmoe_config::ModelConfig {
         gate,
         top_k,
         ..tiny_config()
     };
     let model = CorrMoe::new(&cfg, &device);
-    let data = two_view(2, 4, 64, 0.5, 1e-3);
-    let xs = tensor3(&data.xs, [4, 64, 4], &device);
-    let ys = tensor2(&data.ys, [4, 64], &device);
+    let data = two_view(2, 12, 64, 0.5, 1e-3);
+    let xs = tensor3(&data.xs, [12, 64, 4], &device);
+    let ys = tensor2(&data.ys, [12, 64], &device);
     let noise = PmixSampler { p: 1.0, alpha: 0.1 }
-        .sample(4, &mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
+        .sample(12, &mut rand_chacha::ChaCha8Rng::seed_from_u64(3));
     let out = model.forward(xs, Some(ys), &noise);
     let target = tensor2(
         &[0.3, -0.2, 0.5, 0.1, 0.7, -0.4, 0.2, 0.6, 0.1],

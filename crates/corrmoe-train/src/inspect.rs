@@ -13,11 +13,10 @@ use sha2::{Digest, Sha256};
 use crate::checkpoint;
 use crate::trainer::{TrainerState, load_model};
 
-/// SHA-256 over every parameter and running statistic (module path, shape, f32 values), in
-/// module order.
-pub fn param_digest<M: Module>(model: &M) -> String {
-    struct Hash(Sha256, Vec<String>);
-    impl ModuleVisitor for Hash {
+/// Every parameter and running statistic: module path, shape and f32 values, in module order.
+pub fn param_values<M: Module>(model: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    struct Collect(Vec<(String, Vec<usize>, Vec<f32>)>, Vec<String>);
+    impl ModuleVisitor for Collect {
         fn enter_module(&mut self, name: &str, _: &str) {
             self.1.push(name.to_string());
         }
@@ -31,18 +30,28 @@ pub fn param_digest<M: Module>(model: &M) -> String {
                 .convert::<f32>()
                 .try_into_vec()
                 .expect("f32");
-            self.0.update(self.1.join(".").as_bytes());
-            for d in param.shape().to_vec() {
-                self.0.update((d as u64).to_le_bytes());
-            }
-            for v in values {
-                self.0.update(v.to_le_bytes());
-            }
+            self.0
+                .push((self.1.join("."), param.shape().to_vec(), values));
         }
     }
-    let mut h = Hash(Sha256::new(), Vec::new());
-    model.visit(&mut h);
-    h.0.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    let mut c = Collect(Vec::new(), Vec::new());
+    model.visit(&mut c);
+    c.0
+}
+
+/// SHA-256 over [`param_values`]: one line that says whether two models are bit-identical.
+pub fn param_digest<M: Module>(model: &M) -> String {
+    let mut h = Sha256::new();
+    for (path, shape, values) in param_values(model) {
+        h.update(path.as_bytes());
+        for d in shape {
+            h.update((d as u64).to_le_bytes());
+        }
+        for v in values {
+            h.update(v.to_le_bytes());
+        }
+    }
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// The trainer state and the model of a checkpoint file, built on `device`.

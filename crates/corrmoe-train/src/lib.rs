@@ -11,6 +11,7 @@ pub mod grads;
 pub mod inspect;
 pub mod loss;
 pub mod predict;
+pub mod progress;
 pub mod schedule;
 pub mod tensorboard;
 pub mod trainer;

@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Instant;
 
 use anyhow::{Context, bail};
 use burn::module::Module;
@@ -28,6 +27,7 @@ use crate::eval::{Evaluation, evaluate};
 use crate::grads::{Buckets, squared_norm};
 use crate::loss::LossConfig;
 use crate::predict::predict;
+use crate::progress::{Progress, Step};
 use crate::schedule::{PmixSchedule, learning_rate};
 use crate::tensorboard::Tensorboard;
 
@@ -81,6 +81,8 @@ pub struct TrainOptions {
 #[derive(Debug)]
 pub struct TrainOutcome {
     pub run_dir: PathBuf,
+    /// This worker's rank (rank 0 reports).
+    pub rank: usize,
     pub iteration: u64,
     /// Stopped before `train.iterations` (signal or `train.stop_after`) after a checkpoint.
     pub interrupted: bool,
@@ -244,8 +246,8 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     } else {
         None
     };
-    let started = Instant::now();
-    let first = state.iteration;
+    let progress = Progress::new(t.iterations, state.iteration, rank != 0);
+    let mut reduce_mark = (state.iteration, opts.collective.busy());
     let mut last_checkpoint = resumed_from;
     if rank == 0 {
         eprintln!(
@@ -275,25 +277,17 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         let loss = loss_cfg.loss(&out, virt, state.iteration);
         let mut grads = GradientsParams::from_grads(loss.total.backward(), &model);
         let (layout, mut buckets) = Buckets::flatten(&model, &mut grads, bucket_elems);
+        // The loss and the stop request travel with the gradients: every rank sees the global
+        // mean loss, skips the same steps and stops at the same iteration; one readback a step.
         let stop_requested = opts.stop.load(Ordering::Relaxed);
-        if world > 1 {
-            let flag = Tensor::<1>::from_floats([if stop_requested { 1.0 } else { 0.0 }], &plain);
-            buckets.push(flag);
-            buckets = opts.collective.all_reduce_mean(buckets)?;
-        }
-        let stop_all = if world > 1 {
-            scalars(buckets.pop().expect("stop flag"))[0] > 0.0
-        } else {
-            stop_requested
-        };
-        let checks = Tensor::cat(
-            vec![
-                loss.total.clone().inner(),
-                squared_norm(&buckets).expect("gradients"),
-            ],
-            0,
-        );
-        let [loss_value, grad_sq]: [f32; 2] = scalars(checks).try_into().expect("two scalars");
+        let flag = Tensor::<1>::from_floats([if stop_requested { 1.0 } else { 0.0 }], &plain);
+        buckets.push(Tensor::cat(vec![loss.total.clone().inner(), flag], 0));
+        buckets = opts.collective.all_reduce_mean(buckets)?;
+        let shared = buckets.pop().expect("loss and stop flag");
+        let checks = Tensor::cat(vec![shared, squared_norm(&buckets).expect("gradients")], 0);
+        let [loss_value, stop_flag, grad_sq]: [f32; 3] =
+            scalars(checks).try_into().expect("three scalars");
+        let stop_all = stop_flag > 0.0;
         state.iteration += 1;
         let lr = learning_rate(t, state.iteration - 1);
         if loss_value.is_finite() && grad_sq.is_finite() {
@@ -301,32 +295,46 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             model = optim.step(lr, model, grads);
         } else {
             state.skipped_steps += 1;
-            eprintln!(
+            progress.println(&format!(
                 "corrmoe: iteration {}: non-finite loss ({loss_value}) or gradient norm² ({grad_sq}); step skipped ({} so far)",
                 state.iteration, state.skipped_steps
-            );
+            ));
         }
-        if let Some(tb) = tb
-            .as_mut()
-            .filter(|_| state.iteration % t.log_every.max(1) == 0 || state.iteration == stop_at)
-        {
-            let done = state.iteration - first;
-            let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            let eta = (t.iterations - state.iteration) as f64 / rate.max(1e-9);
-            eprintln!(
-                "iter {:>7}/{} | loss {loss_value:.4} | lr {lr:.3e} | p_mix {p:.3} | epoch {epoch} | {rate:.2} it/s | eta {}",
-                state.iteration,
-                t.iterations,
-                hms(eta)
-            );
+        let log_now = state.iteration % t.log_every.max(1) == 0 || state.iteration == stop_at;
+        let busy = opts.collective.busy();
+        progress.step(
+            &Step {
+                iteration: state.iteration,
+                loss: loss_value,
+                lr,
+                p_mix: p,
+                epoch,
+                allreduce: (world > 1 || !busy.is_zero())
+                    .then(|| (busy - reduce_mark.1) / (state.iteration - reduce_mark.0) as u32),
+            },
+            log_now,
+        );
+        if log_now {
+            reduce_mark = (state.iteration, busy);
+        }
+        if let Some(tb) = tb.as_mut().filter(|_| log_now) {
             log_step(tb, state.iteration, &loss, &out.routing, exp.model.experts)?;
             tb.scalar("train/lr", state.iteration, lr);
             tb.scalar("train/p_mix", state.iteration, p);
-            tb.scalar("train/iterations_per_second", state.iteration, rate);
+            tb.scalar(
+                "train/iterations_per_second",
+                state.iteration,
+                progress.rate(state.iteration),
+            );
             tb.scalar(
                 "train/skipped_steps",
                 state.iteration,
                 state.skipped_steps as f64,
+            );
+            tb.scalar(
+                "train/allreduce_ms_total",
+                state.iteration,
+                busy.as_secs_f64() * 1e3,
             );
             tb.flush()?;
         }
@@ -343,15 +351,13 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                     state.loader = loader.state();
                     state.rng[rank] = RngState::of(&rng);
                     save_best(&checkpoints, &state, &model, &optim)?;
-                    eprintln!(
+                    progress.println(&format!(
                         "corrmoe: new best {} = {metric:.2} at iteration {}",
                         t.select_metric, state.iteration
-                    );
+                    ));
                 }
             }
-            if world > 1 {
-                opts.collective.barrier()?;
-            }
+            opts.collective.barrier()?;
         }
         let finished = state.iteration == stop_at;
         let periodic = state.iteration % t.checkpoint_every.max(1) == 0;
@@ -363,19 +369,18 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                 let path = save(&checkpoints, &state, &model, &optim)?;
                 last_checkpoint = Some(path);
             }
-            if world > 1 {
-                opts.collective.barrier()?;
-            }
+            opts.collective.barrier()?;
         }
         if stop_all && !finished {
             if rank == 0 {
-                eprintln!(
+                progress.println(&format!(
                     "corrmoe: stop requested; checkpoint written at iteration {}",
                     state.iteration
-                );
+                ));
             }
             return Ok(TrainOutcome {
                 run_dir,
+                rank,
                 iteration: state.iteration,
                 interrupted: true,
                 last_checkpoint,
@@ -385,6 +390,7 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     let interrupted = state.iteration < t.iterations;
     Ok(TrainOutcome {
         run_dir,
+        rank,
         iteration: state.iteration,
         interrupted,
         last_checkpoint,
@@ -502,11 +508,6 @@ fn scalars<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .expect("f32 values")
 }
 
-fn hms(secs: f64) -> String {
-    let s = secs.max(0.0).round() as u64;
-    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-}
-
 /// Every rank's RNG position reaches rank 0, which writes them all.
 fn gather_rng_states(
     state: &mut TrainerState,
@@ -535,8 +536,11 @@ fn sections(
     model: &CorrMoe,
     optim: &ModuleOptimizer,
 ) -> anyhow::Result<[(&'static str, Bytes); 2]> {
+    // `valid()` commits the batch-norm running statistics of the last step, which burn keeps
+    // pending (per thread) until the next update: without it a checkpoint lags them by one step
+    // and a resumed run drifts from an uninterrupted one.
     let model_bytes = model
-        .clone()
+        .valid()
         .into_record()
         .into_bytes()
         .context("serialising the model")?;

@@ -1,0 +1,186 @@
+//! `corrmoe-launch <experiment>`: from the command line to training workers.
+//!
+//! The process model is torchrun's. A plain start (or `--nproc-per-node`/`--nnodes`) makes this
+//! process the launcher of one worker per GPU of the node ([`corrmoe_dist::Mode::Spawn`]); the
+//! workers are this same executable with the same arguments and the rank variables
+//! (`RANK`, `LOCAL_RANK`, `WORLD_SIZE`, `MASTER_ADDR`, `MASTER_PORT`) that make them run
+//! in-process ([`corrmoe_dist::Mode::InProcess`]), exactly as under torchrun or `srun`. A world of
+//! one runs in this process without a rendezvous.
+
+use std::ffi::OsString;
+use std::net::TcpListener;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use corrmoe_config::{DeviceSpec, Experiment};
+use corrmoe_dist::{
+    Collective, LaunchFlags, LaunchPlan, Mode, RendezvousConfig, Solo, Transport, WorkerRank,
+    plan_launch,
+};
+use corrmoe_train::trainer::{TrainOptions, TrainOutcome, train};
+
+use crate::RunArgs;
+use crate::supervise::{WorkerSpec, supervise};
+
+/// Where this node sits in a multi-process run (torchrun's flags; the environment of torchrun or
+/// SLURM fills in what is not given).
+#[derive(Args, Clone, Debug, Default)]
+pub struct LaunchArgs {
+    /// Number of machines.
+    #[arg(long)]
+    pub nnodes: Option<usize>,
+    /// This machine's index, `0..nnodes`.
+    #[arg(long)]
+    pub node_rank: Option<usize>,
+    /// Address of the machine of rank 0 (hosts the rendezvous store).
+    #[arg(long)]
+    pub master_addr: Option<String>,
+    /// Port of the rendezvous store.
+    #[arg(long)]
+    pub master_port: Option<u16>,
+    /// Workers on this machine (default: `dist.nproc_per_node`, else one per visible GPU, 1 on
+    /// CPU).
+    #[arg(long)]
+    pub nproc_per_node: Option<usize>,
+}
+
+impl LaunchArgs {
+    fn flags(&self) -> LaunchFlags {
+        LaunchFlags {
+            nnodes: self.nnodes,
+            node_rank: self.node_rank,
+            master_addr: self.master_addr.clone(),
+            master_port: self.master_port,
+            nproc_per_node: self.nproc_per_node,
+        }
+    }
+}
+
+/// SIGTERM (SLURM's warning before the kill) and SIGUSR1 set the returned flag.
+pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))
+            .context("installing signal handlers")?;
+    }
+    Ok(stop)
+}
+
+/// Trains `exp` as `args` asks: in this process, as one worker of a group, or as the launcher of
+/// this node's workers. `None` when this process was a launcher (the workers report).
+pub fn run(
+    exp: &Experiment,
+    args: &RunArgs,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<Option<TrainOutcome>> {
+    let spec = exp.run.device_spec()?;
+    let default_nproc = exp.dist.nproc_per_node.unwrap_or(match spec {
+        DeviceSpec::Cpu => 1,
+        DeviceSpec::Cuda(first) => corrmoe_dist::visible_gpus().saturating_sub(first).max(1),
+    });
+    let env = |k: &str| std::env::var(k).ok();
+    let mut plan = plan_launch(&args.launch.flags(), env, default_nproc)?;
+    match plan.mode {
+        Mode::InProcess => worker(exp, args.resume, &plan, plan.workers[0], stop).map(Some),
+        Mode::Spawn if plan.world_size == 1 && args.launch.nproc_per_node.is_none() => train(
+            exp,
+            TrainOptions {
+                resume: args.resume,
+                collective: Box::new(Solo),
+                stop,
+            },
+        )
+        .map(Some),
+        Mode::Spawn => {
+            if plan.nnodes == 1 && args.launch.master_port.is_none() && env("MASTER_PORT").is_none()
+            {
+                plan.master_port = free_port()?;
+            }
+            eprintln!(
+                "corrmoe: {} workers on this node (node {} of {}), world size {}, store at {}",
+                plan.workers.len(),
+                plan.node_rank,
+                plan.nnodes,
+                plan.world_size,
+                plan.master()
+            );
+            let worker = WorkerSpec {
+                restart_args: vec!["--resume".into()],
+                stop,
+                ..WorkerSpec::current_exe(worker_args(args))?
+            };
+            let log = exp.run.dir.join(format!("launcher-node{}.log", plan.node_rank));
+            let status = supervise(&worker, &plan, exp.dist.max_restarts, &log)?;
+            if !status.success() {
+                bail!("training failed: a worker {status}; see {}", log.display());
+            }
+            Ok(None)
+        }
+    }
+}
+
+/// One rank: its GPU (`run.device` shifted by the local rank), the rendezvous, the collective
+/// (NCCL on CUDA, even in a world of one; the TCP ring on CPU), then the training loop.
+fn worker(
+    exp: &Experiment,
+    resume: bool,
+    plan: &LaunchPlan,
+    me: WorkerRank,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<TrainOutcome> {
+    let device = exp.run.device_spec()?.for_local_rank(me.local_rank);
+    let mut exp = exp.clone();
+    exp.run.device = device.to_string();
+    let rendezvous = RendezvousConfig::for_worker(
+        plan,
+        &me,
+        Duration::from_secs(exp.dist.rendezvous_timeout_s),
+    );
+    let timeout = Duration::from_secs(exp.dist.collective_timeout_s);
+    let collective: Box<dyn Collective> = match device {
+        DeviceSpec::Cpu => corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?,
+        #[cfg(feature = "cuda")]
+        DeviceSpec::Cuda(device_index) => Box::new(corrmoe_dist::Nccl::connect(
+            corrmoe_dist::Rendezvous::join(rendezvous)?,
+            device_index,
+            timeout,
+        )?),
+        #[cfg(not(feature = "cuda"))]
+        DeviceSpec::Cuda(_) => corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?,
+    };
+    train(
+        &exp,
+        TrainOptions {
+            resume,
+            collective,
+            stop,
+        },
+    )
+}
+
+/// The worker's command line: the launcher's, less the flags that would make it a launcher.
+fn worker_args(args: &RunArgs) -> Vec<OsString> {
+    let mut out: Vec<OsString> = vec![args.experiment.clone().expect("checked").into()];
+    for s in &args.set {
+        out.push("--set".into());
+        out.push(s.into());
+    }
+    if let Some(d) = &args.device {
+        out.push("--device".into());
+        out.push(d.into());
+    }
+    if args.resume {
+        out.push("--resume".into());
+    }
+    out
+}
+
+/// A port free on this machine now, for a single-node run's store (as torchrun's standalone
+/// mode does), so that two runs on one machine do not collide.
+fn free_port() -> anyhow::Result<u16> {
+    let listener = TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
+    Ok(listener.local_addr()?.port())
+}

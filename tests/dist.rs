@@ -1,0 +1,167 @@
+//! Data-parallel training on CPU, as a user starts it: `corrmoe-launch <exp> --nproc-per-node 2`
+//! spawns two worker processes that meet over TCP and average gradients with the CPU ring.
+
+mod common;
+
+use std::net::TcpListener;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use burn::prelude::Device;
+use common::*;
+use corrmoe_train::inspect::{load_checkpoint_model, param_values};
+
+/// Max |a - b| over all parameters of two checkpoints, and the largest |a| (for scale).
+fn max_difference(a: &Path, b: &Path) -> (f32, f32) {
+    let load = |p: &Path| param_values(&load_checkpoint_model(p, &Device::flex()).unwrap().1);
+    let (a, b) = (load(a), load(b));
+    assert_eq!(a.len(), b.len());
+    let (mut diff, mut scale) = (0f32, 0f32);
+    for ((pa, sa, va), (pb, sb, vb)) in a.iter().zip(&b) {
+        assert_eq!((pa, sa), (pb, sb));
+        for (x, y) in va.iter().zip(vb) {
+            diff = diff.max((x - y).abs());
+            scale = scale.max(x.abs());
+        }
+    }
+    (diff, scale)
+}
+
+fn checkpoint(run: &Path, iteration: u64) -> std::path::PathBuf {
+    run.join(format!("checkpoints/ckpt-{iteration:09}.corrmoe"))
+}
+
+#[test]
+fn two_workers_of_half_the_batch_match_one_worker() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Adam's step is ~lr * sign(g) for |g| << eps: a larger eps keeps summation-order rounding
+    // in near-zero gradients from turning into lr-sized differences.
+    let extra = "deterministic = true\nadam_eps = 1e-3";
+    let one = tiny(tmp.path(), "one", 6, extra);
+    let two = tiny(tmp.path(), "two", 6, extra);
+    let other = tiny(tmp.path(), "other", 6, &format!("{extra}\nseed = 7"));
+    ok(&launch(&[one.to_str().unwrap()], tmp.path()));
+    let text = ok(&launch(
+        &[two.to_str().unwrap(), "--nproc-per-node", "2"],
+        tmp.path(),
+    ));
+    assert!(text.contains("[rank 0] iter"), "{text}");
+    assert!(text.contains("world size 2"), "{text}");
+    ok(&launch(&[other.to_str().unwrap()], tmp.path()));
+    let last = |name: &str| checkpoint(&tmp.path().join(name), 6);
+    let (diff, scale) = max_difference(&last("one"), &last("two"));
+    // Same gradients up to summation order; Adam can amplify rounding on near-zero gradients.
+    assert!(diff < 2e-5, "2 x 2 vs 1 x 4: max |diff| {diff} (params up to {scale})");
+    // The comparison can fail: another seed moves the parameters far more.
+    let (seed_diff, _) = max_difference(&last("one"), &last("other"));
+    assert!(seed_diff > 100.0 * diff.max(1e-7), "{seed_diff} vs {diff}");
+}
+
+/// The worker processes the launcher `parent` started, with their `RANK`.
+fn workers_of(parent: u32) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+            continue;
+        };
+        let ppid = stat
+            .rsplit(')')
+            .next()
+            .and_then(|s| s.split_whitespace().nth(1))
+            .and_then(|s| s.parse::<u32>().ok());
+        if ppid != Some(parent) {
+            continue;
+        }
+        let environ = std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
+        if let Some(rank) = environ
+            .split(|&b| b == 0)
+            .find_map(|kv| kv.strip_prefix(b"RANK="))
+        {
+            out.push((pid, String::from_utf8_lossy(rank).into_owned()));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_killed_worker_is_restarted_from_the_checkpoint_and_the_run_ends_the_same() {
+    let tmp = tempfile::tempdir().unwrap();
+    // tiny() checkpoints every 4 iterations.
+    let plain = tiny(tmp.path(), "plain", 40, "");
+    let killed = tiny(tmp.path(), "killed", 40, "");
+    ok(&launch(
+        &[plain.to_str().unwrap(), "--nproc-per-node", "2"],
+        tmp.path(),
+    ));
+
+    let mut child = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .args([killed.to_str().unwrap(), "--nproc-per-node", "2"])
+        .current_dir(tmp.path())
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let run = tmp.path().join("killed");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    let victim = loop {
+        assert!(Instant::now() < deadline, "no checkpoint appeared");
+        if checkpoint(&run, 8).is_file() {
+            if let Some((pid, _)) = workers_of(child.id()).into_iter().find(|(_, r)| r == "1") {
+                break pid;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    unsafe { libc::kill(victim as i32, libc::SIGKILL) };
+    let status = child.wait().unwrap();
+    let log = std::fs::read_to_string(run.join("launcher-node0.log")).unwrap();
+    assert!(status.success(), "{log}");
+    assert!(
+        log.contains("rank 1 was killed by signal 9 (SIGKILL); restart 1 of 3"),
+        "{log}"
+    );
+    assert!(checkpoint(&run, 40).is_file(), "{log}");
+    assert_eq!(
+        digest(&run, tmp.path()),
+        digest(&tmp.path().join("plain"), tmp.path()),
+        "the restarted run ends with other parameters:\n{log}"
+    );
+}
+
+#[test]
+fn a_rank_that_never_joins_is_named_in_a_timeout_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "alone", 4, "");
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let start = Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .args([
+            exp.to_str().unwrap(),
+            "--set",
+            "dist.rendezvous_timeout_s=2",
+        ])
+        .current_dir(tmp.path())
+        .envs([
+            ("RANK", "0"),
+            ("LOCAL_RANK", "0"),
+            ("WORLD_SIZE", "2"),
+            ("MASTER_ADDR", "127.0.0.1"),
+            ("MASTER_PORT", &port.to_string()),
+        ])
+        .output()
+        .unwrap();
+    let text = failed(&out);
+    assert!(text.contains("ranks [1] did not arrive within 2"), "{text}");
+    assert!(start.elapsed() < Duration::from_secs(60), "{:?}", start.elapsed());
+}
+
