@@ -15,10 +15,10 @@ use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
 use corrmoe_train::predict::predict;
 use corrmoe_train::trainer::min_points;
 
-use crate::{RunArgs, launch};
+use crate::{RunArgs, launch, sweep};
 
 /// `--device` is one more override, applied last.
-fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
+pub fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
     let mut all = set.to_vec();
     if let Some(d) = device {
         all.push(format!("run.device=\"{d}\""));
@@ -28,8 +28,21 @@ fn overrides(set: &[String], device: &Option<String>) -> Vec<String> {
 
 pub fn train(args: &RunArgs) -> anyhow::Result<()> {
     let path = args.experiment.as_ref().expect("checked by the caller");
-    let exp = Experiment::load(path, &overrides(&args.set, &args.device))?;
+    let set = overrides(&args.set, &args.device);
     let stop = launch::stop_on_signals()?;
+    let exp = match &args.member {
+        Some(name) => {
+            let members = Experiment::load_sweep(path, &set)?;
+            let Some((_, exp)) = members.into_iter().find(|(m, _)| &m.name == name) else {
+                bail!("{}: the sweep has no member {name:?}", path.display());
+            };
+            exp
+        }
+        None => Experiment::load(path, &set)?,
+    };
+    if args.member.is_none() && exp.sweep.is_some() {
+        return sweep::run(path, &exp, args, stop);
+    }
     let Some(outcome) = launch::run(&exp, args, stop)? else {
         return Ok(());
     };
@@ -58,6 +71,19 @@ pub fn info(path: &Path, set: &[String]) -> anyhow::Result<()> {
         print!("{}", exp.to_toml());
         let model = CorrMoe::new(&exp.model, &Device::flex());
         println!("parameters: {}", model.parameter_count());
+        if exp.sweep.is_some() {
+            let members = Experiment::load_sweep(path, set)?;
+            println!("sweep: {} members", members.len());
+            for (i, (m, e)) in members.iter().enumerate() {
+                let params = CorrMoe::new(&e.model, &Device::flex()).parameter_count();
+                println!(
+                    "  {i:>3}  {}  ({params} parameters)  {}  [{}]",
+                    m.name,
+                    e.run.dir.display(),
+                    m.overrides.join(" ")
+                );
+            }
+        }
         return Ok(());
     }
     let file = checkpoint::resolve(path, false).map_err(anyhow::Error::msg)?;

@@ -4,7 +4,9 @@
 mod bench;
 mod commands;
 mod launch;
+mod summary;
 mod supervise;
+mod sweep;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -41,6 +43,9 @@ pub struct RunArgs {
     pub resume: bool,
     #[command(flatten)]
     pub launch: launch::LaunchArgs,
+    /// Run one member of the file's sweep (how a sweep starts its runs).
+    #[arg(long, hide = true)]
+    pub member: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -58,6 +63,9 @@ enum Command {
     Synth(commands::SynthArgs),
     /// Time forward + losses + backward + Adam (and inference) on one device; prints a table.
     Bench(bench::BenchArgs),
+    /// Table of a sweep's members (overrides, final and best validation metrics, throughput),
+    /// best first; also written as summary.csv and summary.md in the sweep directory.
+    Summary { sweep_dir: PathBuf },
 }
 
 fn main() -> ExitCode {
@@ -67,6 +75,7 @@ fn main() -> ExitCode {
         Some(Command::Eval(args)) => commands::eval(&args),
         Some(Command::Synth(args)) => commands::synth(&args),
         Some(Command::Bench(args)) => bench::run(&args),
+        Some(Command::Summary { sweep_dir }) => summary::run(&sweep_dir),
         None => match &cli.run.experiment {
             Some(_) => commands::train(&cli.run),
             None => Err(anyhow::anyhow!(

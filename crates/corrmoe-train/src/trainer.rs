@@ -345,7 +345,10 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                 let evaluation =
                     evaluate(pairs, &exp.eval, false, |b| predict(&eval_model, b, &plain))?;
                 let metric = selected_metric(&evaluation, &t.select_metric);
-                log_validation(tb, &run_dir, state.iteration, &evaluation, metric)?;
+                let rate = progress.rate(state.iteration);
+                let line =
+                    log_validation(tb, &run_dir, state.iteration, &evaluation, metric, rate)?;
+                progress.println(&line);
                 if state.best.is_none_or(|(best, _)| metric > best) {
                     state.best = Some((metric, state.iteration));
                     state.loader = loader.state();
@@ -463,7 +466,8 @@ fn log_validation(
     step: u64,
     e: &Evaluation,
     metric: f64,
-) -> anyhow::Result<()> {
+    iterations_per_second: f64,
+) -> anyhow::Result<String> {
     let o = &e.direct.overall;
     for (i, th) in ["5", "10", "20"].iter().enumerate() {
         tb.scalar(&format!("val/auc{th}"), step, o.auc[i]);
@@ -479,7 +483,12 @@ fn log_validation(
         }
     }
     tb.flush()?;
-    let line = serde_json::json!({ "iteration": step, "selected": metric, "val": o });
+    let line = serde_json::json!({
+        "iteration": step,
+        "selected": metric,
+        "iterations_per_second": iterations_per_second,
+        "val": o,
+    });
     use std::io::Write;
     let path = run_dir.join("metrics.jsonl");
     let mut f = std::fs::OpenOptions::new()
@@ -488,7 +497,7 @@ fn log_validation(
         .open(&path)
         .with_context(|| format!("{}", path.display()))?;
     writeln!(f, "{line}").with_context(|| format!("{}", path.display()))?;
-    eprintln!(
+    Ok(format!(
         "validation @ {step}: AUC@5/10/20 {:.2}/{:.2}/{:.2} | mAP@5/10/20 {:.2}/{:.2}/{:.2} | F1 {:.2}",
         o.auc[0],
         o.auc[1],
@@ -497,8 +506,7 @@ fn log_validation(
         o.map[1],
         o.map[2],
         o.f1.unwrap_or(f64::NAN)
-    );
-    Ok(())
+    ))
 }
 
 fn scalars<const D: usize>(t: Tensor<D>) -> Vec<f32> {
