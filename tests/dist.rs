@@ -52,7 +52,10 @@ fn two_workers_of_half_the_batch_match_one_worker() {
     let last = |name: &str| checkpoint(&tmp.path().join(name), 6);
     let (diff, scale) = max_difference(&last("one"), &last("two"));
     // Same gradients up to summation order; Adam can amplify rounding on near-zero gradients.
-    assert!(diff < 2e-5, "2 x 2 vs 1 x 4: max |diff| {diff} (params up to {scale})");
+    assert!(
+        diff < 2e-5,
+        "2 x 2 vs 1 x 4: max |diff| {diff} (params up to {scale})"
+    );
     // The comparison can fail: another seed moves the parameters far more.
     let (seed_diff, _) = max_difference(&last("one"), &last("other"));
     assert!(seed_diff > 100.0 * diff.max(1e-7), "{seed_diff} vs {diff}");
@@ -162,6 +165,9 @@ fn a_rank_that_never_joins_is_named_in_a_timeout_error() {
         .unwrap();
     let text = failed(&out);
     assert!(text.contains("ranks [1] did not arrive within 2"), "{text}");
-    assert!(start.elapsed() < Duration::from_secs(60), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() < Duration::from_secs(60),
+        "{:?}",
+        start.elapsed()
+    );
 }
-

@@ -36,6 +36,9 @@ pub struct BenchArgs {
     /// PMix probability during the timed steps.
     #[arg(long, default_value_t = 0.35)]
     pub pmix_p: f64,
+    /// Time forward, backward and the optimizer separately (a device sync after each).
+    #[arg(long)]
+    pub phases: bool,
     /// Also write the table as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -109,13 +112,29 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     };
     let mut times = Vec::new();
     let mut losses = Vec::new();
+    // With --phases every phase ends in a device sync: the split of a step, at some cost to it.
+    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    let mut mark = |t: &mut Instant, i: usize, step: usize| -> anyhow::Result<()> {
+        if args.phases {
+            plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            if step >= args.warmup {
+                phases[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+            *t = Instant::now();
+        }
+        Ok(())
+    };
     for step in 0..args.warmup + args.steps {
         let t0 = Instant::now();
+        let mut t = t0;
         let (xs, ys, virt) = to(&dev);
         let out = model.forward(xs, Some(ys), &sampler.sample(b, &mut rng));
         let loss = loss_cfg.loss(&out, virt, 1);
+        mark(&mut t, 0, step)?;
         let grads = GradientsParams::from_grads(loss.total.backward(), &model);
+        mark(&mut t, 1, step)?;
         model = optim.step(exp.train.lr, model, grads);
+        mark(&mut t, 2, step)?;
         let value: Vec<f32> = loss
             .total
             .inner()
@@ -129,6 +148,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             losses.push(value[0]);
         }
     }
+    let phase_ms: Vec<f64> = phases
+        .into_iter()
+        .filter(|p| !p.is_empty())
+        .map(median)
+        .collect();
     let train_peak = peak_gib(&plain);
     let train_ms = median(times);
 
@@ -171,6 +195,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         1e3 / infer_ms,
         peak(peak_gib(&plain))
     );
+    if let [fwd, bwd, adam] = phase_ms[..] {
+        println!("| - forward + losses | {fwd:.1} | | |");
+        println!("| - backward | {bwd:.1} | | |");
+        println!("| - adam | {adam:.1} | | |");
+    }
     println!(
         "losses over timed steps: first {:.4}, last {:.4}",
         losses[0],
@@ -179,7 +208,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
-            "train_ms": train_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms, "losses": losses,
+            "train_ms": train_ms, "phases_ms": phase_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms, "losses": losses,
         });
         corrmoe_train::checkpoint::write_atomic(
             path,

@@ -112,7 +112,10 @@ pub fn run(
                 stop,
                 ..WorkerSpec::current_exe(worker_args(args))?
             };
-            let log = exp.run.dir.join(format!("launcher-node{}.log", plan.node_rank));
+            let log = exp
+                .run
+                .dir
+                .join(format!("launcher-node{}.log", plan.node_rank));
             let status = supervise(&worker, &plan, exp.dist.max_restarts, &log)?;
             if !status.success() {
                 bail!("training failed: a worker {status}; see {}", log.display());

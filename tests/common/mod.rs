@@ -92,4 +92,3 @@ pub fn digest(run: &Path, cwd: &Path) -> String {
         .expect("digest line")
         .to_string()
 }
-

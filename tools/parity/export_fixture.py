@@ -14,9 +14,28 @@ import argparse
 import math
 import sys
 
+import json
+import struct
+
 import numpy as np
 import torch
-from safetensors.torch import save_file
+
+try:
+    from safetensors.torch import save_file
+except ImportError:  # the format is small enough to write by hand
+    def save_file(tensors, path, metadata=None):
+        header, blobs, offset = {"__metadata__": metadata or {}}, [], 0
+        for name in sorted(tensors):
+            t = tensors[name].detach().to(torch.float32).contiguous().cpu()
+            blob = t.numpy().tobytes()
+            header[name] = {"dtype": "F32", "shape": list(t.shape),
+                            "data_offsets": [offset, offset + len(blob)]}
+            blobs.append(blob)
+            offset += len(blob)
+        text = json.dumps(header).encode()
+        text += b" " * (-len(text) % 8)
+        with open(path, "wb") as f:
+            f.write(struct.pack("<Q", len(text)) + text + b"".join(blobs))
 
 CFG = dict(C=16, L=2, E=3, top_k=1, heads=4, k1=9, k2=6, M=8, n_oa=2, stem_resblocks=1,
            gate="paper", moe_impl="dense")

@@ -154,8 +154,13 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
     }
     let n1 = (d.n as f64 * m.prune_ratio).floor() as usize;
     let n2 = (n1 as f64 * m.prune_ratio).floor() as usize;
-    if m.k.iter().any(|&k| k < 1) {
-        fail("model.k", &m.k, "each entry must be at least 1")?;
+    if m.k.iter().any(|&k| k < 3 || k % 3 != 0) {
+        fail(
+            "model.k",
+            &m.k,
+            "each entry must be a positive multiple of 3 (the annular convolution groups the k \
+             neighbours in rings of 3)",
+        )?;
     }
     if m.k[0] > d.n {
         fail(

@@ -231,7 +231,7 @@ fn set_value_syntax() {
     assert_eq!(e.model.k, vec![9, 6]);
     let e = clean()
         .set(&[
-            "model.k=[7,5]",
+            "model.k=[12,6]",
             "run.dir=some/dir",
             "run.name=\"quoted\"",
             "model.gate=switch",
@@ -241,7 +241,7 @@ fn set_value_syntax() {
         ])
         .load_str("x.toml", "")
         .unwrap();
-    assert_eq!(e.model.k, vec![7, 5]);
+    assert_eq!(e.model.k, vec![12, 6]);
     assert_eq!(e.run.dir, PathBuf::from("some/dir"));
     assert_eq!(e.run.name, "quoted");
     assert_eq!(e.model.gate, Gate::Switch);
@@ -339,12 +339,13 @@ fn invalid_values_name_the_key() {
             "300",
         ),
         (
-            "[data]\nn = 256\n[model]\nk = [9, 200]\n",
+            "[data]\nn = 256\n[model]\nk = [9, 201]\n",
             &[],
             "model.k",
-            "200",
+            "201",
         ),
         ("[model]\nk = [9]\n", &[], "model.k", "9"),
+        ("[model]\nk = [8, 6]\n", &[], "model.k", "multiple of 3"),
         ("[data]\nn = 30\n[model]\nk = [3, 3]\n", &[], "data.n", "30"),
         ("[model]\nclusters = 0\n", &[], "model.clusters", "0"),
         ("", &["train.batch_size=0"], "train.batch_size", "0"),

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: bench torch parity nccl
+# Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz and a copy of
+# ../shared/tools/torch-ref at .device/torch-ref (both git-ignored, carried). Results go to $OUT.
+set -uo pipefail
+cd "$(dirname "$0")/../.."
+OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+
+# NVRTC compiles cubecl's CUDA C++ at run time and needs CUDA's headers.
+export CUDA_PATH="${CUDA_PATH:-$(dirname "$(dirname "$(command -v nvcc)")")}"
+# cudarc opens libnccl.so; PyTorch's wheel ships libnccl.so.2 only.
+nccl_dir=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nccl.__path__)[0], "lib"))' 2>/dev/null)
+mkdir -p /tmp/nccl && ln -sf "$nccl_dir/libnccl.so.2" /tmp/nccl/libnccl.so
+export LD_LIBRARY_PATH="/tmp/nccl:${LD_LIBRARY_PATH:-}"
+export NCCL_NVLS_ENABLE=0
+BIN=/tmp/corrmoe-launch
+[ -x $BIN ] || xz -dc .device/bin/corrmoe-launch.xz > $BIN && chmod +x $BIN
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+
+# The paper's model on synthetic data (B = 32, N = 2000), for the training runs.
+SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.train_pairs=256
+     --set data.synthetic.val_pairs=8 --set train.iterations=60 --set train.log_every=10
+     --set train.val_every=100000 --set train.checkpoint_every=100000 --set train.ess_start=0)
+
+for stage in "$@"; do
+  echo "=== $stage"
+  case $stage in
+    bench)
+      timeout 420 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
+        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
+    torch)
+      PYTHONUNBUFFERED=1 timeout 540 python3 .device/torch-ref/bench.py --B 32 --N 2000 \
+        --modes eager,tf32,compile,bf16 --steps 20 2>&1 | tee "$OUT/torch_bench.txt" ;;
+    parity)
+      PYTHONUNBUFFERED=1 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
+        --out "$OUT/parity.safetensors" 2>&1 | tail -5 ;;
+    nccl)
+      # The same 60 iterations in one process (no collective) and as a world of one through NCCL.
+      timeout 280 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \
+        2>&1 | grep -E "iter|error|finished" | tee "$OUT/solo.txt"
+      timeout 280 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
+        --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
+    *) echo "unknown stage $stage" ;;
+  esac
+done
