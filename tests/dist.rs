@@ -43,9 +43,19 @@ fn two_workers_of_half_the_batch_match_one_worker() {
     let other = tiny(tmp.path(), "other", 6, &format!("{extra}\nseed = 7"));
     ok(&launch(&[one.to_str().unwrap()], tmp.path()));
     let text = ok(&launch(
-        &[two.to_str().unwrap(), "--nproc-per-node", "2"],
+        &[
+            two.to_str().unwrap(),
+            "--nproc-per-node",
+            "2",
+            "--set",
+            "dist.check_params_every=3",
+        ],
         tmp.path(),
     ));
+    assert!(
+        text.contains("parameters identical on all 2 ranks at iteration 6"),
+        "{text}"
+    );
     assert!(text.contains("[rank 0] iter"), "{text}");
     assert!(text.contains("world size 2"), "{text}");
     ok(&launch(&[other.to_str().unwrap()], tmp.path()));

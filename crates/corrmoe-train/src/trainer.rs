@@ -25,6 +25,7 @@ use crate::checkpoint::{self, Checkpoints};
 use crate::device::device;
 use crate::eval::{Evaluation, evaluate};
 use crate::grads::{Buckets, squared_norm};
+use crate::inspect::param_digest;
 use crate::loss::LossConfig;
 use crate::predict::predict;
 use crate::progress::{Progress, Step};
@@ -362,6 +363,16 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             }
             opts.collective.barrier()?;
         }
+        let check_every = exp.dist.check_params_every;
+        if check_every > 0 && world > 1 && state.iteration % check_every == 0 {
+            check_replicas(opts.collective.as_mut(), &model, state.iteration)?;
+            if rank == 0 {
+                progress.println(&format!(
+                    "corrmoe: parameters identical on all {world} ranks at iteration {}",
+                    state.iteration
+                ));
+            }
+        }
         let finished = state.iteration == stop_at;
         let periodic = state.iteration % t.checkpoint_every.max(1) == 0;
         if finished || periodic || stop_all {
@@ -514,6 +525,28 @@ fn scalars<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .convert::<f32>()
         .try_into_vec()
         .expect("f32 values")
+}
+
+/// `dist.check_params_every`: every rank compares the digest of its parameters with rank 0's.
+fn check_replicas(
+    collective: &mut dyn Collective,
+    model: &CorrMoe,
+    iteration: u64,
+) -> anyhow::Result<()> {
+    let mine = param_digest(model);
+    let reference = collective.broadcast_bytes(0, mine.clone().into_bytes())?;
+    let same = u8::from(reference == mine.as_bytes());
+    // Every rank learns every verdict, so all stop together.
+    let verdicts: Vec<u8> = (0..collective.world_size())
+        .map(|r| collective.broadcast_bytes(r, vec![same]).map(|v| v[0]))
+        .collect::<Result<_, _>>()?;
+    if let Some(bad) = verdicts.iter().position(|&v| v == 0) {
+        bail!(
+            "iteration {iteration}: the parameters of rank {bad} differ from rank 0's \
+             (dist.check_params_every); replicas have diverged"
+        );
+    }
+    Ok(())
 }
 
 /// Every rank's RNG position reaches rank 0, which writes them all.
