@@ -176,6 +176,29 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     let infer_ms = median(infer);
+
+    // `prune` as users run it: one pass over the B pairs, then each pair's direct pose
+    let pairs: Vec<crate::prune::Input> = batch
+        .xs
+        .chunks_exact(4 * batch.n)
+        .enumerate()
+        .map(|(index, xs)| crate::prune::Input {
+            index,
+            name: None,
+            scene: None,
+            xs: xs.to_vec(),
+        })
+        .collect();
+    let mut pruning = Vec::new();
+    for step in 0..args.warmup + args.steps {
+        let t0 = Instant::now();
+        crate::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain)?;
+        if step >= args.warmup {
+            pruning.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let prune_ms = median(pruning);
+    let prune_pairs_s = b as f64 * 1e3 / prune_ms;
     let peak = |p: Option<f64>| p.map(|g| format!("{g:.2}")).unwrap_or_else(|| "n/a".into());
     println!(
         "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps",
@@ -201,6 +224,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         println!("| - adam | {adam:.1} | | |");
     }
     println!(
+        "| prune (B={b} pairs per pass + poses) | {prune_ms:.1} | {prune_pairs_s:.2} pairs/s | {} |",
+        peak(peak_gib(&plain))
+    );
+    println!(
         "losses over timed steps: first {:.4}, last {:.4}",
         losses[0],
         losses[losses.len() - 1]
@@ -208,7 +235,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.json {
         let json = serde_json::json!({
             "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
-            "train_ms": train_ms, "phases_ms": phase_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms, "losses": losses,
+            "train_ms": train_ms, "phases_ms": phase_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms,
+            "prune_ms": prune_ms, "prune_pairs_per_s": prune_pairs_s, "losses": losses,
         });
         corrmoe_train::checkpoint::write_atomic(
             path,

@@ -3,7 +3,9 @@
 
 mod bench;
 mod commands;
+mod export;
 mod launch;
+mod prune;
 mod summary;
 mod supervise;
 mod sweep;
@@ -63,6 +65,10 @@ enum Command {
     Synth(commands::SynthArgs),
     /// Time forward + losses + backward + Adam (and inference) on one device; prints a table.
     Bench(bench::BenchArgs),
+    /// Prune correspondences with a trained model: inlier mask, weights, E-hat and pose per pair.
+    Prune(prune::PruneArgs),
+    /// Write a trained model's weights as a self-contained safetensors file.
+    Export(export::ExportArgs),
     /// Table of a sweep's members (overrides, final and best validation metrics, throughput),
     /// best first; also written as summary.csv and summary.md in the sweep directory.
     Summary { sweep_dir: PathBuf },
@@ -75,6 +81,8 @@ fn main() -> ExitCode {
         Some(Command::Eval(args)) => commands::eval(&args),
         Some(Command::Synth(args)) => commands::synth(&args),
         Some(Command::Bench(args)) => bench::run(&args),
+        Some(Command::Prune(args)) => prune::run(&args),
+        Some(Command::Export(args)) => export::run(&args),
         Some(Command::Summary { sweep_dir }) => summary::run(&sweep_dir),
         None => match &cli.run.experiment {
             Some(_) => commands::train(&cli.run),

@@ -216,7 +216,9 @@ pub fn ransac_baseline(batch: &Batch, cfg: &EvalConfig, seed: u64) -> Result<Pre
     }
 }
 
-fn ransac_params(cfg: &EvalConfig, seed: u64) -> RansacParams {
+/// The robust estimator's settings from `cfg`, its sampler seeded with `seed` (the pair's
+/// position in the pass, so a rerun reproduces the numbers).
+pub fn ransac_params(cfg: &EvalConfig, seed: u64) -> RansacParams {
     RansacParams {
         threshold: cfg.ransac_threshold,
         confidence: cfg.ransac_confidence,
@@ -234,7 +236,22 @@ fn pair_label(index: usize, item: &EvalItem) -> String {
 }
 
 /// Point lists in the geometry crate's form.
-type Points = Vec<[f64; 2]>;
+pub type Points = Vec<[f64; 2]>;
+
+/// `[x1, y1, x2, y2]` rows (flattened) as `(x1, x2)` point lists.
+pub fn split_points(xs: &[f32]) -> (Points, Points) {
+    xs.chunks_exact(4)
+        .map(|c| {
+            let c = |k: usize| f64::from(c[k]);
+            ([c(0), c(1)], [c(2), c(3)])
+        })
+        .unzip()
+}
+
+/// `ŷ < threshold`: the correspondences a prediction calls inliers.
+pub fn predicted_inliers(y_hat: &[f32], threshold: f64) -> Vec<bool> {
+    y_hat.iter().map(|&y| f64::from(y) < threshold).collect()
+}
 
 /// The correspondences of a batch of one as `(x1, x2)` point lists.
 fn points(batch: &Batch) -> Result<(Points, Points)> {
@@ -249,13 +266,7 @@ fn points(batch: &Batch) -> Result<(Points, Points)> {
         batch.xs.len(),
         batch.n
     );
-    let (mut p1, mut p2) = (Vec::with_capacity(batch.n), Vec::with_capacity(batch.n));
-    for c in batch.xs.chunks_exact(4) {
-        let c = |k: usize| f64::from(c[k]);
-        p1.push([c(0), c(1)]);
-        p2.push([c(2), c(3)]);
-    }
-    Ok((p1, p2))
+    Ok(split_points(&batch.xs))
 }
 
 fn gt_pose(batch: &Batch) -> Result<Pose> {
@@ -286,7 +297,12 @@ fn pair_pose(est: Option<Pose>, gt: &Pose) -> PairPose {
 
 /// CLNet `estimate_pose_from_E`: the decomposition of `Ê` with most masked points in front of
 /// both cameras; `None` when `Ê` is unusable or no masked point passes.
-fn direct_pose(e: &Matrix3<f64>, p1: &[[f64; 2]], p2: &[[f64; 2]], mask: &[bool]) -> Option<Pose> {
+pub fn direct_pose(
+    e: &Matrix3<f64>,
+    p1: &[[f64; 2]],
+    p2: &[[f64; 2]],
+    mask: &[bool],
+) -> Option<Pose> {
     if !(e.iter().all(|v| v.is_finite()) && e.norm() > 0.0) {
         return None;
     }
@@ -294,8 +310,9 @@ fn direct_pose(e: &Matrix3<f64>, p1: &[[f64; 2]], p2: &[[f64; 2]], mask: &[bool]
     (rp.num_inliers > 0).then_some(rp.pose)
 }
 
-/// CLNet `estimate_pose_norm_kpts` on the masked points.
-fn ransac_pose(
+/// CLNet `estimate_pose_norm_kpts` on the masked points; `None` when fewer than five are masked
+/// or no model is found.
+pub fn ransac_pose(
     p1: &[[f64; 2]],
     p2: &[[f64; 2]],
     mask: &[bool],
@@ -337,11 +354,7 @@ fn score_pair(
         batch.ys.len()
     );
     let gt = gt_pose(batch)?;
-    let mask: Vec<bool> = pred
-        .y_hat
-        .iter()
-        .map(|&y| f64::from(y) < cfg.pose_threshold)
-        .collect();
+    let mask = predicted_inliers(&pred.y_hat, cfg.pose_threshold);
     let e = pred.essential();
     let direct = pair_pose(direct_pose(&e, &p1, &p2, &mask), &gt);
     let ransac = ransac.then(|| {

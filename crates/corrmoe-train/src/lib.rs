@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod device;
 pub mod eval;
+pub mod export;
 pub mod grads;
 pub mod inspect;
 pub mod loss;

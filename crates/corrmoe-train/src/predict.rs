@@ -1,8 +1,10 @@
-//! The network as an evaluation method: one pair (batch 1, all N) in, E-hat and the full-size
-//! distances out.
+//! The network as an evaluation method: pairs in, E-hat, the full-size distances and the solver's
+//! per-match weights out. `eval` (one pair at a time) and `prune` (batches of equal-N pairs)
+//! share [`predict_pairs`], so they cannot disagree.
 
 use burn::prelude::*;
 use corrmoe_data::Batch;
+use corrmoe_model::eight_point::solver_weights;
 use corrmoe_model::{CorrMoe, PmixNoise};
 
 use crate::eval::Prediction;
@@ -14,17 +16,65 @@ fn host(t: Tensor<2>) -> anyhow::Result<Vec<f32>> {
         .map_err(|e| anyhow::anyhow!("reading a result back from the device: {e:?}"))
 }
 
-/// `model` should be a `valid()` copy (batch norm on running statistics, PMix off).
-pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> anyhow::Result<Prediction> {
-    let xs = Tensor::<3>::from_data(TensorData::new(batch.xs.clone(), [1, batch.n, 4]), device);
+fn host_int(t: Tensor<2, Int>) -> anyhow::Result<Vec<i64>> {
+    t.into_data()
+        .convert::<i64>()
+        .try_into_vec()
+        .map_err(|e| anyhow::anyhow!("reading indices back from the device: {e:?}"))
+}
+
+/// One pair's result from [`predict_pairs`].
+pub struct PairPrediction {
+    pub prediction: Prediction,
+    /// The eight-point solver's normalised weight of every input correspondence; 0 for the
+    /// ones the two pruning stages dropped.
+    pub weights: Vec<f32>,
+}
+
+/// `xs`: `b` pairs of `n` normalised correspondences each, `[b, n, 4]` flattened. `model` should
+/// be a `valid()` copy (batch norm on running statistics, PMix off), so pairs of a batch do not
+/// interact.
+pub fn predict_pairs(
+    model: &CorrMoe,
+    xs: Vec<f32>,
+    b: usize,
+    n: usize,
+    device: &Device,
+) -> anyhow::Result<Vec<PairPrediction>> {
+    let xs = Tensor::<3>::from_data(TensorData::new(xs, [b, n, 4]), device);
     let out = model.forward(xs, None, &PmixNoise::off());
+    let [idx1, idx2] = out.kept;
+    let solver = host(solver_weights(out.w2))?;
+    let kept = host_int(idx1.gather(1, idx2))?;
     let e = host(out.e_hat)?;
-    let mut e_hat = [0.0f64; 9];
-    for (d, s) in e_hat.iter_mut().zip(e) {
-        *d = f64::from(s);
-    }
-    Ok(Prediction {
-        e_hat,
-        y_hat: host(out.y_hat)?,
-    })
+    let y = host(out.y_hat)?;
+    let n2 = kept.len() / b;
+    Ok((0..b)
+        .map(|i| {
+            let mut e_hat = [0.0f64; 9];
+            for (d, s) in e_hat.iter_mut().zip(&e[9 * i..9 * i + 9]) {
+                *d = f64::from(*s);
+            }
+            let mut weights = vec![0.0f32; n];
+            for (&k, &w) in kept[n2 * i..n2 * (i + 1)]
+                .iter()
+                .zip(&solver[n2 * i..n2 * (i + 1)])
+            {
+                weights[k as usize] = w;
+            }
+            PairPrediction {
+                prediction: Prediction {
+                    e_hat,
+                    y_hat: y[n * i..n * (i + 1)].to_vec(),
+                },
+                weights,
+            }
+        })
+        .collect())
+}
+
+/// One pair (a batch of one): what `eval` scores.
+pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> anyhow::Result<Prediction> {
+    let mut out = predict_pairs(model, batch.xs.clone(), 1, batch.n, device)?;
+    Ok(out.remove(0).prediction)
 }

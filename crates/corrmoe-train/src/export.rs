@@ -1,0 +1,209 @@
+//! Trained weights as safetensors, so a model trained here can be used by other tools (and one
+//! made elsewhere loaded here).
+//!
+//! Tensor names are burn's module paths joined with dots, the same paths [`param_values`] and
+//! `param-digest` use (e.g. `stage1.stem_bn.running_mean`); batch-norm running statistics are
+//! included. Values are f32 in burn's layouts: a linear layer's `weight` is `[d_in, d_out]`
+//! (`y = x W + b`, the transpose of PyTorch's), features are channels-last. The metadata holds
+//! the resolved experiment TOML under [`CONFIG_KEY`] (the file is self-contained: it says which
+//! network to build) and the iteration under [`ITERATION_KEY`].
+//!
+//! [`param_values`]: crate::inspect::param_values
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail, ensure};
+use burn::prelude::*;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use corrmoe_config::Experiment;
+use corrmoe_model::CorrMoe;
+use safetensors::SafeTensors;
+
+use crate::checkpoint;
+use crate::inspect::load_checkpoint_model;
+
+/// Metadata key of the resolved experiment TOML.
+pub const CONFIG_KEY: &str = "corrmoe.config";
+/// Metadata key of the training iteration the weights come from.
+pub const ITERATION_KEY: &str = "corrmoe.iteration";
+
+/// The safetensors bytes of `model`, with `config` (resolved TOML) and `iteration` (where known)
+/// as metadata.
+pub fn to_safetensors(
+    model: &CorrMoe,
+    config: &str,
+    iteration: Option<u64>,
+) -> anyhow::Result<Vec<u8>> {
+    let mut store = SafetensorsStore::from_bytes(None).metadata(CONFIG_KEY, config);
+    if let Some(i) = iteration {
+        store = store.metadata(ITERATION_KEY, i.to_string());
+    }
+    model
+        .save_into(&mut store)
+        .map_err(|e| anyhow::anyhow!("collecting the model's tensors: {e}"))?;
+    store
+        .get_bytes()
+        .map_err(|e| anyhow::anyhow!("serialising safetensors: {e}"))
+}
+
+/// A model ready to run, wherever it came from.
+pub struct TrainedModel {
+    /// The checkpoint or safetensors file it was read from.
+    pub file: PathBuf,
+    /// The resolved experiment TOML it was trained with.
+    pub config: String,
+    pub experiment: Experiment,
+    /// The training iteration; `None` for a safetensors file that does not record it.
+    pub iteration: Option<u64>,
+    pub model: CorrMoe,
+}
+
+/// Builds the network `bytes` (safetensors) describe and loads its tensors; `file` labels errors.
+/// Every tensor of the network must be present with its shape, and no other tensor may be.
+pub fn from_safetensors(
+    bytes: Vec<u8>,
+    file: &Path,
+    device: &Device,
+) -> anyhow::Result<TrainedModel> {
+    let f = file.display();
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("{f}: not a safetensors file"))?;
+    let meta = header.metadata().clone().unwrap_or_default();
+    let config = meta
+        .get(CONFIG_KEY)
+        .with_context(|| {
+            format!("{f}: no `{CONFIG_KEY}` metadata (the experiment TOML the weights belong to)")
+        })?
+        .clone();
+    let experiment = Experiment::from_toml_str(&config)
+        .with_context(|| format!("{f}: `{CONFIG_KEY}` metadata"))?;
+    let iteration = match meta.get(ITERATION_KEY) {
+        Some(s) => Some(
+            s.parse()
+                .with_context(|| format!("{f}: `{ITERATION_KEY}` metadata {s:?}"))?,
+        ),
+        None => None,
+    };
+    let mut model = CorrMoe::new(&experiment.model, device);
+    // checked here rather than by the store, for one short message naming the tensor
+    let mut store = SafetensorsStore::from_bytes(Some(bytes))
+        .validate(false)
+        .allow_partial(true);
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| anyhow::anyhow!("{f}: {e}"))?;
+    if let Some(e) = result.errors.first() {
+        bail!("{f}: {e} ({} problems in all)", result.errors.len());
+    }
+    if let Some((path, _)) = result.missing.first() {
+        bail!(
+            "{f}: no tensor `{path}` ({} missing in all)",
+            result.missing.len()
+        );
+    }
+    ensure!(
+        result.unused.is_empty(),
+        "{f}: tensors the configured network does not have: {}",
+        result.unused.join(", ")
+    );
+    Ok(TrainedModel {
+        file: file.to_path_buf(),
+        config,
+        experiment,
+        iteration,
+        model,
+    })
+}
+
+/// A `.safetensors` file, a checkpoint file, or a run directory (its latest checkpoint, or
+/// `best`), built on `device`.
+pub fn load_trained(path: &Path, best: bool, device: &Device) -> anyhow::Result<TrainedModel> {
+    if path.extension().is_some_and(|e| e == "safetensors") {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        return from_safetensors(bytes, path, device);
+    }
+    let file = checkpoint::resolve(path, best).map_err(anyhow::Error::msg)?;
+    let (state, model) = load_checkpoint_model(&file, device)?;
+    let experiment = Experiment::from_toml_str(&state.config)
+        .with_context(|| format!("{}: stored configuration", file.display()))?;
+    Ok(TrainedModel {
+        file,
+        config: state.config,
+        experiment,
+        iteration: Some(state.iteration),
+        model,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inspect::{param_digest, param_values};
+
+    const TINY: &str = "[model]\nchannels = 8\nclusters = 4\nwidth = 16\nstack_depth = 1\nheads = 2\nstem_resblocks = 1\n";
+
+    fn tiny() -> (String, CorrMoe) {
+        let exp = Experiment::from_toml_str(TINY).unwrap();
+        let model = CorrMoe::new(&exp.model, &Device::flex());
+        (exp.to_toml(), model)
+    }
+
+    #[test]
+    fn export_then_import_gives_the_same_parameters_under_the_documented_names() {
+        let (config, model) = tiny();
+        let bytes = to_safetensors(&model, &config, Some(17)).unwrap();
+
+        let file = SafeTensors::deserialize(&bytes).unwrap();
+        let mut names: Vec<(String, Vec<usize>)> = file
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.shape().to_vec()))
+            .collect();
+        names.sort();
+        let mut expected: Vec<(String, Vec<usize>)> = param_values(&model)
+            .into_iter()
+            .map(|(p, s, _)| (p, s))
+            .collect();
+        expected.sort();
+        assert_eq!(names, expected);
+        assert!(
+            names
+                .iter()
+                .any(|(n, _)| n == "stage1.stem_bn.running_mean")
+        );
+
+        // a fresh network has other random weights; the import replaces all of them
+        assert_ne!(param_digest(&tiny().1), param_digest(&model));
+        let back = from_safetensors(bytes, Path::new("m.safetensors"), &Device::flex()).unwrap();
+        assert_eq!(param_digest(&back.model), param_digest(&model));
+        assert_eq!(back.iteration, Some(17));
+        assert_eq!(back.config, config);
+    }
+
+    #[test]
+    fn a_file_for_another_network_or_without_its_configuration_is_refused() {
+        let (config, model) = tiny();
+        let wider = config.replace("width = 16", "width = 32");
+        assert_ne!(wider, config);
+        let bytes = to_safetensors(&model, &wider, None).unwrap();
+        let err = from_safetensors(bytes, Path::new("m.safetensors"), &Device::flex())
+            .err()
+            .unwrap();
+        let text = format!("{err:#}");
+        assert!(
+            text.starts_with("m.safetensors: Shape mismatch for '"),
+            "{text}"
+        );
+
+        let mut store = SafetensorsStore::from_bytes(None);
+        model.save_into(&mut store).unwrap();
+        let err = from_safetensors(
+            store.get_bytes().unwrap(),
+            Path::new("m.safetensors"),
+            &Device::flex(),
+        )
+        .err()
+        .unwrap();
+        assert!(format!("{err:#}").contains(CONFIG_KEY), "{err:#}");
+    }
+}

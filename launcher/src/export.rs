@@ -1,0 +1,41 @@
+//! `corrmoe-launch export`: a trained model's weights as one self-contained safetensors file
+//! (names and layout: `corrmoe_train::export`, README "Using a trained model").
+
+use std::path::PathBuf;
+
+use anyhow::ensure;
+use burn::prelude::*;
+use clap::Args;
+use corrmoe_train::checkpoint::write_atomic;
+use corrmoe_train::export::{load_trained, to_safetensors};
+use corrmoe_train::inspect::param_digest;
+
+#[derive(Args)]
+pub struct ExportArgs {
+    /// Run directory or checkpoint file.
+    pub model: PathBuf,
+    /// The safetensors file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Use the best checkpoint of a run directory instead of the latest.
+    #[arg(long)]
+    pub best: bool,
+}
+
+pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
+    ensure!(
+        args.out.extension().is_some_and(|e| e == "safetensors"),
+        "--out {}: the file name must end in .safetensors (that is how prune recognises it)",
+        args.out.display()
+    );
+    let trained = load_trained(&args.model, args.best, &Device::flex())?;
+    let bytes = to_safetensors(&trained.model, &trained.config, trained.iteration)?;
+    write_atomic(&args.out, &bytes)?;
+    eprintln!(
+        "wrote {} (from {}, param-digest {})",
+        args.out.display(),
+        trained.file.display(),
+        param_digest(&trained.model)
+    );
+    Ok(())
+}

@@ -1,0 +1,429 @@
+//! `corrmoe-launch prune` and `export` as a user runs them, with a tiny model trained on CPU.
+
+mod common;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use common::*;
+use corrmoe_data::{Dump, Pair, write_dump};
+use corrmoe_geometry::{Pose, pose_error};
+use nalgebra::{Matrix3, Vector3};
+use serde_json::Value;
+
+/// A tiny run trained for 8 iterations; its run directory.
+fn trained(dir: &Path) -> PathBuf {
+    let exp = tiny(dir, "run", 8, "");
+    ok(&launch(&[exp.to_str().unwrap()], dir));
+    dir.join("run")
+}
+
+fn prune(args: &[&str], cwd: &Path) -> String {
+    let mut all = vec!["prune"];
+    all.extend_from_slice(args);
+    ok(&launch(&all, cwd))
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn fixture_pairs(count: usize) -> Vec<Pair> {
+    let dump = Dump::open(fixture(), 0).unwrap();
+    (0..count).map(|i| dump.read_pair(i).unwrap()).collect()
+}
+
+fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap_or(f64::INFINITY))
+        .collect()
+}
+
+fn bools(v: &Value) -> Vec<bool> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_bool().unwrap())
+        .collect()
+}
+
+fn matrix(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap().iter().flat_map(floats).collect()
+}
+
+fn pose(v: &Value) -> Option<Pose> {
+    (!v.is_null()).then(|| Pose {
+        r: Matrix3::from_row_slice(&matrix(&v["r"])),
+        t: Vector3::from_row_slice(&floats(&v["t"])),
+    })
+}
+
+fn same_mask(a: &[bool], b: &[bool], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    let differ = a.iter().zip(b).filter(|(x, y)| x != y).count();
+    assert_eq!(
+        differ,
+        0,
+        "{what}: {differ} of {} mask entries differ",
+        a.len()
+    );
+}
+
+fn close(a: &[f64], b: &[f64], tol: f64, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!((x - y).abs() <= tol, "{what}[{i}]: {x} vs {y}");
+    }
+}
+
+/// Our pose error against `eval`'s per-pair entry (`null` = failure).
+fn same_pose_error(est: Option<Pose>, gt: &Pose, eval: &Value, what: &str) {
+    match est {
+        None => assert!(eval["rotation_deg"].is_null(), "{what}: eval found a pose"),
+        Some(p) => {
+            let e = pose_error(&p, gt);
+            let (r, t) = (
+                eval["rotation_deg"].as_f64(),
+                eval["translation_deg"].as_f64(),
+            );
+            let r = r.unwrap_or_else(|| panic!("{what}: eval failed, prune did not"));
+            assert!(
+                (e.rotation - r).abs() < 1e-6,
+                "{what}: {} vs {r}",
+                e.rotation
+            );
+            assert!((e.translation - t.unwrap()).abs() < 1e-6, "{what}");
+        }
+    }
+}
+
+/// The weighted eight-point solve (the smallest eigenvector of `sum w r r^T`, `r` the design row
+/// with `r . vec(E) = x2^T E x1`), row-major.
+fn eight_point(xs: &[[f32; 4]], w: &[f64]) -> Vec<f64> {
+    let mut a = nalgebra::SMatrix::<f64, 9, 9>::zeros();
+    for (c, &w) in xs.iter().zip(w) {
+        let [x1, y1, x2, y2] = c.map(f64::from);
+        let r = nalgebra::SVector::<f64, 9>::from([
+            x2 * x1,
+            x2 * y1,
+            x2,
+            y2 * x1,
+            y2 * y1,
+            y2,
+            x1,
+            y1,
+            1.0,
+        ]);
+        a += r * r.transpose() * w;
+    }
+    let eig = a.symmetric_eigen();
+    eig.eigenvectors
+        .column(eig.eigenvalues.imin())
+        .iter()
+        .copied()
+        .collect()
+}
+
+#[test]
+fn pruning_the_fixture_gives_evals_numbers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained(tmp.path());
+    let (run, data) = (run.to_str().unwrap(), fixture());
+    let data = data.to_str().unwrap();
+    prune(
+        &[run, "--input", data, "--output", "p.json", "--ransac"],
+        tmp.path(),
+    );
+    ok(&launch(
+        &["eval", run, "--data", data, "--json", "e.json", "--ransac"],
+        tmp.path(),
+    ));
+    let (p, e) = (
+        read_json(&tmp.path().join("p.json")),
+        read_json(&tmp.path().join("e.json")),
+    );
+    let pose_th = p["pose_threshold"].as_f64().unwrap();
+    let inlier_th = p["inlier_threshold"].as_f64().unwrap();
+    assert_eq!(pose_th, e["eval"]["pose_threshold"].as_f64().unwrap());
+    assert_eq!(inlier_th, e["eval"]["inlier_threshold"].as_f64().unwrap());
+    let (pairs, per_pair) = (
+        p["pairs"].as_array().unwrap(),
+        e["per_pair"].as_array().unwrap(),
+    );
+    assert_eq!(pairs.len(), 40);
+    assert_eq!(pairs.len(), per_pair.len());
+    let mut ns: Vec<usize> = Vec::new();
+    for (i, ((pp, ep), gt)) in pairs
+        .iter()
+        .zip(per_pair)
+        .zip(fixture_pairs(40))
+        .enumerate()
+    {
+        let what = format!("pair {i}");
+        let n = pp["n"].as_u64().unwrap() as usize;
+        ns.push(n);
+        assert_eq!(pp["index"], ep["index"], "{what}");
+        assert_eq!(n as u64, ep["n"].as_u64().unwrap(), "{what}");
+        let y_hat = floats(&pp["y_hat"]);
+        let mask = bools(&pp["mask"]);
+        assert_eq!(
+            y_hat.iter().filter(|&&y| y < pose_th).count() as u64,
+            ep["pose_mask"].as_u64().unwrap(),
+            "{what}"
+        );
+        let below: Vec<bool> = y_hat.iter().map(|&y| y < inlier_th).collect();
+        same_mask(&mask, &below, &what);
+        // precision / recall of the mask against the fixture's labels
+        let gt_in: Vec<bool> = gt.ys.iter().map(|&y| f64::from(y) < inlier_th).collect();
+        let tp = mask.iter().zip(&gt_in).filter(|(a, b)| **a && **b).count() as f64;
+        let np = mask.iter().filter(|&&m| m).count() as f64;
+        let ng = gt_in.iter().filter(|&&g| g).count() as f64;
+        close(
+            &[tp / (np + 1e-15), tp / (ng + 1e-15)],
+            &[
+                ep["precision"].as_f64().unwrap(),
+                ep["recall"].as_f64().unwrap(),
+            ],
+            1e-12,
+            &what,
+        );
+        let gt_pose = Pose {
+            r: gt.rotation(),
+            t: gt.translation(),
+        };
+        same_pose_error(pose(&pp["pose"]), &gt_pose, &ep["direct"], &what);
+        same_pose_error(pose(&pp["ransac_pose"]), &gt_pose, &ep["ransac"], &what);
+        // the solver's weights: normalised over the matches both stages kept, and E-hat is
+        // their weighted eight-point solution
+        let w = floats(&pp["weights"]);
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-3, "{what}");
+        assert!(w.iter().filter(|&&x| x > 0.0).count() <= n / 4, "{what}");
+        let dot: f64 = eight_point(&gt.xs, &w)
+            .iter()
+            .zip(matrix(&pp["e_hat"]))
+            .map(|(a, b)| a * b)
+            .sum();
+        assert!(
+            dot.abs() > 1.0 - 1e-4,
+            "{what}: E-hat . eight-point = {dot}"
+        );
+    }
+    // pairs of equal N ran batched, yet agree with eval's one-at-a-time pass
+    ns.sort();
+    assert!(ns.windows(2).any(|w| w[0] == w[1]), "{ns:?}");
+}
+
+/// `x = K x_n` for `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
+fn pixel(k: [f64; 4], x: f32, y: f32) -> (f64, f64) {
+    (k[0] * f64::from(x) + k[2], k[1] * f64::from(y) + k[3])
+}
+
+#[test]
+fn a_text_file_with_intrinsics_gives_the_result_of_the_equivalent_dump() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained(tmp.path());
+    let run = run.to_str().unwrap();
+    let pair = fixture_pairs(1).remove(0);
+    write_dump(tmp.path().join("one.h5"), std::slice::from_ref(&pair)).unwrap();
+    let (k1, k2) = (
+        [1024.0, 512.0, 320.0, 240.0],
+        [2048.0, 1024.0, 300.0, 200.0],
+    );
+    let mut text = String::from("# x1 y1 x2 y2 (pixels)\n\n");
+    for (i, c) in pair.xs.iter().enumerate() {
+        let ((x1, y1), (x2, y2)) = (pixel(k1, c[0], c[1]), pixel(k2, c[2], c[3]));
+        if i % 2 == 0 {
+            writeln!(text, "{x1} {y1}\t{x2}  {y2}").unwrap();
+        } else {
+            writeln!(text, "{x1},{y1}, {x2},{y2} # match {i}").unwrap();
+        }
+    }
+    std::fs::write(tmp.path().join("matches.txt"), text).unwrap();
+    std::fs::write(
+        tmp.path().join("cameras.txt"),
+        "# image 1: fx fy cx cy\n1024 512 320 240\n# image 2: K row by row\n2048 0 300  0 1024 200  0 0 1\n",
+    )
+    .unwrap();
+
+    prune(
+        &[run, "--input", "one.h5", "--output", "dump.json"],
+        tmp.path(),
+    );
+    prune(
+        &[
+            run,
+            "--input",
+            "matches.txt",
+            "--k1",
+            "1024,512,320,240",
+            "--k2",
+            "2048,1024,300,200",
+            "--output",
+            "text.h5",
+        ],
+        tmp.path(),
+    );
+    prune(
+        &[
+            run,
+            "--input",
+            "matches.txt",
+            "--cameras",
+            "cameras.txt",
+            "--output",
+            "cams.json",
+        ],
+        tmp.path(),
+    );
+    let dump = &read_json(&tmp.path().join("dump.json"))["pairs"][0];
+    let cams = &read_json(&tmp.path().join("cams.json"))["pairs"][0];
+    same_mask(&bools(&dump["mask"]), &bools(&cams["mask"]), "mask");
+    close(
+        &floats(&dump["weights"]),
+        &floats(&cams["weights"]),
+        1e-5,
+        "weights",
+    );
+    close(
+        &matrix(&dump["e_hat"]),
+        &matrix(&cams["e_hat"]),
+        1e-5,
+        "e_hat",
+    );
+    assert_eq!(cams["name"], "matches.txt");
+
+    let file = hdf5::File::open(tmp.path().join("text.h5")).unwrap();
+    let g = file.group("0").unwrap();
+    let read = |key: &str| -> Vec<f64> { g.dataset(key).unwrap().read_raw::<f64>().unwrap() };
+    let mask: Vec<bool> = read("mask").iter().map(|&m| m == 1.0).collect();
+    same_mask(&mask, &bools(&dump["mask"]), "HDF5 mask");
+    assert!(mask.iter().any(|&m| m) && mask.iter().any(|&m| !m));
+    close(&read("weights"), &floats(&dump["weights"]), 1e-5, "weights");
+    close(&read("e_hat"), &matrix(&dump["e_hat"]), 1e-5, "e_hat");
+    let direct = pose(&dump["pose"]).expect("the dump's pair has a pose");
+    close(&read("R"), direct.r.transpose().as_slice(), 1e-5, "R");
+    close(&read("t"), direct.t.as_slice(), 1e-5, "t");
+}
+
+#[test]
+fn exported_safetensors_round_trip_the_parameters() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained(tmp.path());
+    let run_s = run.to_str().unwrap();
+    write_dump(tmp.path().join("two.h5"), &fixture_pairs(2)).unwrap();
+    ok(&launch(
+        &["export", run_s, "--out", "m.safetensors"],
+        tmp.path(),
+    ));
+    prune(
+        &[run_s, "--input", "two.h5", "--output", "ckpt.json"],
+        tmp.path(),
+    );
+    prune(
+        &["m.safetensors", "--input", "two.h5", "--output", "st.json"],
+        tmp.path(),
+    );
+    let (ckpt, st) = (
+        read_json(&tmp.path().join("ckpt.json")),
+        read_json(&tmp.path().join("st.json")),
+    );
+    assert_eq!(
+        st["param_digest"].as_str().unwrap(),
+        digest(&run, tmp.path())
+    );
+    assert_eq!(st["param_digest"], ckpt["param_digest"]);
+    assert_eq!(st["iteration"], 8);
+    assert_eq!(st["pairs"], ckpt["pairs"]);
+    let text = failed(&launch(&["export", run_s, "--out", "m.bin"], tmp.path()));
+    assert!(text.contains(".safetensors"), "{text}");
+}
+
+#[test]
+fn a_pair_too_small_is_an_error_naming_it_or_skipped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = trained(tmp.path());
+    let run = run.to_str().unwrap();
+    let mut pairs = fixture_pairs(2);
+    let mut small = pairs[0].clone();
+    small.xs.truncate(20);
+    small.ys.truncate(20);
+    small.name = Some("small pair".into());
+    pairs.insert(1, small);
+    write_dump(tmp.path().join("three.h5"), &pairs).unwrap();
+    std::fs::write(tmp.path().join("out.json"), "old").unwrap();
+    let before = std::fs::read_dir(tmp.path()).unwrap().count();
+
+    let text = failed(&launch(
+        &["prune", run, "--input", "three.h5", "--output", "out.json"],
+        tmp.path(),
+    ));
+    assert!(
+        text.contains("pair 1 (small pair): only 20 matches"),
+        "{text}"
+    );
+    assert!(text.contains("--skip-invalid"), "{text}");
+    assert_eq!(
+        std::fs::read_to_string(tmp.path().join("out.json")).unwrap(),
+        "old"
+    );
+    let text = failed(&launch(
+        &["prune", run, "--input", "three.h5", "--output", "new.h5"],
+        tmp.path(),
+    ));
+    assert!(text.contains("pair 1 (small pair)"), "{text}");
+    assert_eq!(
+        std::fs::read_dir(tmp.path()).unwrap().count(),
+        before,
+        "a file was left"
+    );
+
+    let text = prune(
+        &[
+            run,
+            "--input",
+            "three.h5",
+            "--output",
+            "out.json",
+            "--skip-invalid",
+        ],
+        tmp.path(),
+    );
+    assert!(
+        text.contains("warning: ") && text.contains("small pair"),
+        "{text}"
+    );
+    let out = read_json(&tmp.path().join("out.json"));
+    let indices: Vec<u64> = out["pairs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(indices, [0, 2]);
+    assert_eq!(out["skipped"][0]["index"], 1);
+    assert_eq!(out["skipped"][0]["n"], 20);
+
+    std::fs::write(tmp.path().join("few.txt"), "1 2 3 4\n5 6 7 8\n").unwrap();
+    let text = failed(&launch(
+        &[
+            "prune",
+            run,
+            "--input",
+            "few.txt",
+            "--k1",
+            "500,500,320,240",
+            "--k2",
+            "500,500,320,240",
+            "--output",
+            "few.json",
+        ],
+        tmp.path(),
+    ));
+    assert!(
+        text.contains("few.txt: pair 0 (few.txt): only 2 matches"),
+        "{text}"
+    );
+    assert!(!tmp.path().join("few.json").exists());
+}
