@@ -336,6 +336,19 @@ fn exported_safetensors_round_trip_the_parameters() {
     assert_eq!(st["param_digest"], ckpt["param_digest"]);
     assert_eq!(st["iteration"], 8);
     assert_eq!(st["pairs"], ckpt["pairs"]);
+    // `info` and `eval` read the exported file too.
+    let st_digest = digest(&tmp.path().join("m.safetensors"), tmp.path());
+    assert_eq!(st_digest, digest(&run, tmp.path()));
+    let eval = |model: &str| {
+        ok(&launch(&["eval", model, "--data", "two.h5"], tmp.path()))
+            .lines()
+            .filter(|l| l.contains("AUC") || l.contains("overall"))
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+    };
+    let (from_run, from_st) = (eval(run_s), eval("m.safetensors"));
+    assert!(!from_run.is_empty());
+    assert_eq!(from_run, from_st);
     let text = failed(&launch(&["export", run_s, "--out", "m.bin"], tmp.path()));
     assert!(text.contains(".safetensors"), "{text}");
 }

@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
@@ -11,6 +11,7 @@ use corrmoe_model::CorrMoe;
 use corrmoe_train::checkpoint;
 use corrmoe_train::device::device;
 use corrmoe_train::eval;
+use corrmoe_train::export::load_trained;
 use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
 use corrmoe_train::predict::predict;
 use corrmoe_train::trainer::min_points;
@@ -86,6 +87,18 @@ pub fn info(path: &Path, set: &[String]) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    if path.extension().is_some_and(|e| e == "safetensors") {
+        let trained = load_trained(path, false, &Device::flex())?;
+        println!("weights: {}", trained.file.display());
+        if let Some(it) = trained.iteration {
+            println!("iteration: {it}");
+        }
+        println!("parameters: {}", trained.model.parameter_count());
+        println!("param-digest: {}", param_digest(&trained.model));
+        println!("--- configuration ---");
+        print!("{}", trained.config);
+        return Ok(());
+    }
     let file = checkpoint::resolve(path, false).map_err(anyhow::Error::msg)?;
     let (state, model) = load_checkpoint_model(&file, &Device::flex())?;
     println!("checkpoint: {}", file.display());
@@ -102,7 +115,7 @@ pub fn info(path: &Path, set: &[String]) -> anyhow::Result<()> {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Run directory or checkpoint file of the model to evaluate.
+    /// Run directory, checkpoint file or exported `.safetensors` of the model to evaluate.
     pub model: Option<PathBuf>,
     /// Dump (HDF5, OANet layout) to evaluate on.
     #[arg(long)]
@@ -141,15 +154,17 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             .labelled("ransac-baseline", &args.data)
         }
         (None, Some(model_path)) => {
-            let file = checkpoint::resolve(model_path, args.best).map_err(anyhow::Error::msg)?;
             let dev = device(&args.device.parse::<DeviceSpec>()?)?;
-            let (state, model) = load_checkpoint_model(&file, &dev)?;
-            let exp = Experiment::from_toml_str(&state.config)
-                .with_context(|| format!("{}: stored configuration", file.display()))?;
-            let model = model.valid();
-            let pairs = EvalPairs::new(Source::dump(&args.data, min_points(&exp))?, 2)?;
+            let trained = load_trained(model_path, args.best, &dev)?;
+            let exp = &trained.experiment;
+            let model = trained.model.valid();
+            let pairs = EvalPairs::new(Source::dump(&args.data, min_points(exp))?, 2)?;
+            let label = match trained.iteration {
+                Some(it) => format!("corrmoe@{it}"),
+                None => format!("corrmoe:{}", trained.file.display()),
+            };
             eval::evaluate(pairs, &exp.eval, args.ransac, |b| predict(&model, b, &dev))?
-                .labelled(&format!("corrmoe@{}", state.iteration), &args.data)
+                .labelled(&label, &args.data)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),
         (None, None) => {
