@@ -5,7 +5,7 @@ mod common;
 
 use std::net::TcpListener;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use burn::prelude::Device;
@@ -111,15 +111,10 @@ fn a_killed_worker_is_restarted_from_the_checkpoint_and_the_run_ends_the_same() 
         tmp.path(),
     ));
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .args([killed.to_str().unwrap(), "--nproc-per-node", "2"])
-        .current_dir(tmp.path())
-        .env_remove("RANK")
-        .env_remove("WORLD_SIZE")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_quiet(
+        &[killed.to_str().unwrap(), "--nproc-per-node", "2"],
+        tmp.path(),
+    );
     let run = tmp.path().join("killed");
     let deadline = Instant::now() + Duration::from_secs(300);
     let victim = loop {

@@ -4,7 +4,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -54,15 +53,7 @@ fn an_interrupted_sweep_resumes_and_the_summary_has_every_member() {
         assert!(info.contains(name), "{name} not listed:\n{info}");
     }
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .arg(&file)
-        .current_dir(tmp.path())
-        .env_remove("RANK")
-        .env_remove("WORLD_SIZE")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_quiet(&[file.to_str().unwrap()], tmp.path());
     // Stop the sweep (as SLURM would, with SIGTERM) once the first member is finished and the
     // second has a checkpoint.
     let deadline = Instant::now() + Duration::from_secs(300);

@@ -167,14 +167,7 @@ fn worker(
 /// The worker's command line: the launcher's, less the flags that would make it a launcher.
 fn worker_args(args: &RunArgs) -> Vec<OsString> {
     let mut out: Vec<OsString> = vec![args.experiment.clone().expect("checked").into()];
-    for s in &args.set {
-        out.push("--set".into());
-        out.push(s.into());
-    }
-    if let Some(d) = &args.device {
-        out.push("--device".into());
-        out.push(d.into());
-    }
+    out.extend(args.overrides_as_args());
     if args.resume {
         out.push("--resume".into());
     }

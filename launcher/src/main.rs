@@ -50,6 +50,18 @@ pub struct RunArgs {
     pub member: Option<String>,
 }
 
+impl RunArgs {
+    /// `--set` and `--device` as given, for the runs this one starts (workers, sweep members).
+    pub fn overrides_as_args(&self) -> Vec<std::ffi::OsString> {
+        let sets = self.set.iter().flat_map(|s| ["--set".into(), s.into()]);
+        let device = self
+            .device
+            .iter()
+            .flat_map(|d| ["--device".into(), d.into()]);
+        sets.chain(device).collect()
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Resolved configuration and parameter count of an experiment file; iteration, epoch,

@@ -188,11 +188,40 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
             std::thread::sleep(Duration::from_millis(25));
         }
     }
-    if let Some((rank, status)) = failed {
+    if let Some(first) = failed {
+        // Peers of a dead worker fail within moments (their sockets close); whichever exit was
+        // polled first, the cause is a worker killed by a signal if there is one.
+        std::thread::sleep(Duration::from_millis(200));
+        let mut dead = vec![first];
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            if let Ok(Some(status)) = w.child.try_wait() {
+                w.status = Some(status);
+                if !status.success() {
+                    dead.push((w.rank.rank, status));
+                }
+            }
+        }
+        let cause = dead
+            .iter()
+            .copied()
+            .find(|(_, s)| s.signal().is_some())
+            .unwrap_or(first);
+        let others: Vec<String> = dead
+            .iter()
+            .filter(|d| d.0 != cause.0)
+            .map(|(r, s)| format!("rank {r} {}", describe(*s)))
+            .collect();
+        let also = if others.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", others.join(", "))
+        };
         log.note(&format!(
-            "rank {rank} {}; stopping the others",
-            describe(status)
+            "rank {} {}{also}; stopping the others",
+            cause.0,
+            describe(cause.1)
         ));
+        failed = Some(cause);
         stop(&mut workers, spec.grace, log);
     }
     // The relays end at EOF; a grandchild still holding a pipe must not hold us forever.

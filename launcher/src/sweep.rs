@@ -279,14 +279,7 @@ fn spawn(
     let mut cmd =
         Command::new(std::env::current_exe().context("finding the launcher's own executable")?);
     let mut argv: Vec<OsString> = vec![path.into(), "--member".into(), member.name.clone().into()];
-    for s in &args.set {
-        argv.push("--set".into());
-        argv.push(s.into());
-    }
-    if let Some(d) = &args.device {
-        argv.push("--device".into());
-        argv.push(d.into());
-    }
+    argv.extend(args.overrides_as_args());
     if has_checkpoint(exp) {
         argv.push("--resume".into());
     }

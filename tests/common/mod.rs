@@ -2,7 +2,7 @@
 #![allow(dead_code)] // each test file uses its own subset
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 
 pub fn launch(args: &[&str], cwd: &Path) -> Output {
     Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
@@ -12,6 +12,19 @@ pub fn launch(args: &[&str], cwd: &Path) -> Output {
         .env_remove("WORLD_SIZE")
         .output()
         .expect("corrmoe-launch runs")
+}
+
+/// `corrmoe-launch args` in the background, its output discarded.
+pub fn spawn_quiet(args: &[&str], cwd: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("corrmoe-launch starts")
 }
 
 pub fn ok(out: &Output) -> String {
