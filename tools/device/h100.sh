@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
 # Usage: tools/device/h100.sh STAGE...   with STAGE in: bench torch parity nccl
-# Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz and a copy of
-# ../shared/tools/torch-ref at .device/torch-ref (both git-ignored, carried). Results go to $OUT.
+# Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
+# earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
+# .device/torch-ref (all git-ignored, carried). Results go to $OUT.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
@@ -14,8 +15,9 @@ nccl_dir=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nc
 mkdir -p /tmp/nccl && ln -sf "$nccl_dir/libnccl.so.2" /tmp/nccl/libnccl.so
 export LD_LIBRARY_PATH="/tmp/nccl:${LD_LIBRARY_PATH:-}"
 export NCCL_NVLS_ENABLE=0
-BIN=/tmp/corrmoe-launch
+BIN=/tmp/corrmoe-launch BASE=/tmp/corrmoe-base
 [ -x $BIN ] || xz -dc .device/bin/corrmoe-launch.xz > $BIN && chmod +x $BIN
+[ -f .device/bin/base.xz ] && { [ -x $BASE ] || xz -dc .device/bin/base.xz > $BASE && chmod +x $BASE; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
 # The paper's model on synthetic data (B = 32, N = 2000), for the training runs.
@@ -27,11 +29,17 @@ for stage in "$@"; do
   echo "=== $stage"
   case $stage in
     bench)
-      timeout 420 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
-        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
+      # The same fixed-seed steps with both builds: timings, and losses that must agree.
+      [ -x $BASE ] && timeout 280 $BASE bench --device cuda --batch 32 --n 2000 --steps 20 \
+        --warmup 3 --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt"
+      timeout 280 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
+        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt"
+      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 2 --phases \
+        2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
     torch)
       PYTHONUNBUFFERED=1 timeout 540 python3 .device/torch-ref/bench.py --B 32 --N 2000 \
-        --modes eager,tf32,compile,bf16 --steps 20 2>&1 | tee "$OUT/torch_bench.txt" ;;
+        --modes eager,tf32,compile,bf16 --steps 20 --budget_s 500 --json "$OUT/torch_bench.json" \
+        2>&1 | tee "$OUT/torch_bench.txt" ;;
     parity)
       PYTHONUNBUFFERED=1 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
         --out "$OUT/parity.safetensors" 2>&1 | tail -5 ;;
