@@ -12,18 +12,12 @@ pub fn knn_indices(x: Tensor<3>, k: usize) -> Tensor<3, Int> {
     neg_dist.topk_with_indices(k, 2).1
 }
 
-/// Edge features `[f_i, f_i - f_j]` for the `k` neighbours `j` of every point `i`:
-/// `[B, N, C] -> [B, N, k, 2C]`. Differentiable with respect to the features.
-pub fn graph_edges(x: Tensor<3>, k: usize) -> Tensor<4> {
+/// Rows of `x: [B, N, C]` at `idx: [B, N, k]` (indices within each sample): `[B, N, k, C]`.
+/// Differentiable with respect to `x` (the backward is a scatter-add).
+pub fn gather_neighbours(x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
     let [b, n, c] = x.dims();
-    let idx = knn_indices(x.clone(), k);
+    let k = idx.dims()[2];
     let offset = Tensor::<1, Int>::arange(0..b as i64, &x.device()).reshape([b, 1, 1]) * n as i64;
     let flat = (idx + offset).reshape([b * n * k]);
-    let neighbours: Tensor<4> = x
-        .clone()
-        .reshape([b * n, c])
-        .select(0, flat)
-        .reshape([b, n, k, c]);
-    let centre: Tensor<4> = x.reshape([b, n, 1, c]).expand([b, n, k, c]);
-    Tensor::cat(vec![centre.clone(), centre - neighbours], 3)
+    x.reshape([b * n, c]).select(0, flat).reshape([b, n, k, c])
 }

@@ -6,6 +6,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::{gelu, sigmoid};
 
+use crate::knn::gather_neighbours;
 use crate::layers::{BatchNorm, PointCn, instance_norm, linear};
 
 /// `Linear -> BN -> GELU -> Linear -> BN`: the gate MLP of the three attentions.
@@ -61,14 +62,34 @@ impl Mdab {
         }
     }
 
-    /// `e: [B, N, k, 2C] -> [B, N, k, C]`.
-    pub fn forward(&self, e: Tensor<4>) -> Tensor<4> {
-        let [b, n, k, _] = e.dims();
+    /// The embedding `W [f_i, f_i - f_j] + b` of the edges from each point `i` of `x: [B, N, C]`
+    /// to its neighbours `j` in `idx: [B, N, k]`: `[B, N, k, C]`.
+    ///
+    /// With `W = [W1; W2]` it equals `f_i (W1 + W2) - f_j W2 + b`: two GEMMs over the N points
+    /// and a gather, instead of building the `[B, N, k, 2C]` edge tensor and a GEMM over `N k`
+    /// rows (the explicit branch's largest memory traffic).
+    pub fn embed_edges(&self, x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
+        let c = x.dims()[2];
+        let w = self.embed.weight.val(); // [2C, C]
+        let w2 = w.clone().slice([c..2 * c, 0..c]);
+        let w12 = w.slice([0..c, 0..c]) + w2.clone();
+        let centre = x.clone().matmul(w12.unsqueeze()); // [B,N,C]
+        let far = gather_neighbours(x.matmul(w2.unsqueeze()), idx); // [B,N,k,C]
+        let g = centre.unsqueeze_dim(2) - far;
+        match &self.embed.bias {
+            Some(bias) => g + bias.val().reshape([1, 1, 1, c]),
+            None => g,
+        }
+    }
+
+    /// `x: [B, N, C]` and its kNN graph `idx: [B, N, k]` -> `[B, N, k, C]`.
+    pub fn forward(&self, x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
+        let [b, n, k] = idx.dims();
         let pcn = |m: &PointCn, g: Tensor<4>| -> Tensor<4> {
             let c = g.dims()[3];
             m.forward(g.reshape([b, n * k, c])).reshape([b, n, k, c])
         };
-        let g = self.embed.forward(e);
+        let g = self.embed_edges(x, idx);
         let c = g.dims()[3];
         let g: Tensor<4> = self
             .embed_bn

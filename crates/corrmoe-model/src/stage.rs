@@ -6,7 +6,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
-use crate::knn::graph_edges;
+use crate::knn::knn_indices;
 use crate::layers::{BatchNorm, ResBlock, linear};
 use crate::mdab::{AnnularConv, Mdab};
 use crate::moe::BiFusion;
@@ -90,9 +90,8 @@ impl PruningStage {
         let f = self.stem_blocks.iter().fold(f, |f, blk| blk.forward(f));
         let fm = mix(f, pmix[0].as_ref(), eps);
         let fi = mix(self.implicit.forward(fm.clone()), pmix[1].as_ref(), eps);
-        let ge = self
-            .annular
-            .forward(self.mdab.forward(graph_edges(fm, self.k)));
+        let graph = knn_indices(fm.clone(), self.k);
+        let ge = self.annular.forward(self.mdab.forward(fm, graph));
         let ge = mix(ge, pmix[2].as_ref(), eps);
         let mut t = Tensor::cat(vec![fi, ge], 2); // [B,N,2C]
         if let Some(reduce) = &self.reduce {

@@ -6,7 +6,8 @@ use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
 use corrmoe_model::flow_attention::FlowAttention;
-use corrmoe_model::knn::knn_indices;
+use corrmoe_model::knn::{gather_neighbours, knn_indices};
+use corrmoe_model::mdab::Mdab;
 use corrmoe_model::moe::Moe;
 use corrmoe_model::pmix::{PmixDraw, mix};
 use rand::{Rng, SeedableRng};
@@ -45,6 +46,26 @@ fn knn_equals_brute_force() {
             );
             assert_eq!(want[0], i as i64, "self is the nearest");
         }
+    }
+}
+
+#[test]
+fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
+    let device = Device::flex();
+    let (b, n, c, k) = (2, 30, 8, 6);
+    let mdab = Mdab::new(c, k, &device);
+    let x = tensor3(&random(2, b * n * c), [b, n, c], &device);
+    let idx = knn_indices(x.clone(), k);
+    let centre: Tensor<4> = x.clone().reshape([b, n, 1, c]).expand([b, n, k, c]);
+    let edges = Tensor::cat(
+        vec![centre.clone(), centre - gather_neighbours(x.clone(), idx.clone())],
+        3,
+    );
+    let want: Vec<f32> = mdab.embed.forward(edges).into_data().try_to_vec().unwrap();
+    let got: Vec<f32> = mdab.embed_edges(x, idx).into_data().try_to_vec().unwrap();
+    assert_eq!(got.len(), b * n * k * c);
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-5, "{g} vs {w}");
     }
 }
 
