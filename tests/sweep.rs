@@ -123,3 +123,37 @@ fn a_bad_sweep_key_is_rejected_before_anything_runs() {
     assert!(text.contains("model.expert"), "{text}");
     assert!(!tmp.path().join("bad").exists(), "something ran");
 }
+
+#[test]
+fn a_slurm_array_task_runs_its_member_alone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = sweep_file(tmp.path(), "array");
+    let dir = tmp.path().join("array");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .arg(&file)
+        .current_dir(tmp.path())
+        .env_remove("RANK")
+        .env_remove("WORLD_SIZE")
+        .env("SLURM_ARRAY_TASK_ID", "2")
+        .output()
+        .unwrap();
+    let text = ok(&out);
+    assert!(
+        text.contains("sweep member 2 of 4: experts-3_stack_depth-1"),
+        "{text}"
+    );
+    let ran: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("checkpoints").is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(ran, ["experts-3_stack_depth-1"], "{text}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
+        .arg(&file)
+        .current_dir(tmp.path())
+        .env("SLURM_ARRAY_TASK_ID", "4")
+        .output()
+        .unwrap();
+    assert!(failed(&out).contains("the sweep has 4 members"));
+}

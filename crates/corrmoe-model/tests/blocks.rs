@@ -58,7 +58,10 @@ fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
     let idx = knn_indices(x.clone(), k);
     let centre: Tensor<4> = x.clone().reshape([b, n, 1, c]).expand([b, n, k, c]);
     let edges = Tensor::cat(
-        vec![centre.clone(), centre - gather_neighbours(x.clone(), idx.clone())],
+        vec![
+            centre.clone(),
+            centre - gather_neighbours(x.clone(), idx.clone()),
+        ],
         3,
     );
     let want: Vec<f32> = mdab.embed.forward(edges).into_data().try_to_vec().unwrap();
