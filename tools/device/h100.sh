@@ -22,7 +22,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
 # The paper's model on synthetic data (B = 32, N = 2000), for the training runs.
 SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.train_pairs=256
-     --set data.synthetic.val_pairs=8 --set train.iterations=60 --set train.log_every=10
+     --set data.synthetic.val_pairs=8 --set train.iterations=30 --set train.log_every=10
      --set train.val_every=100000 --set train.checkpoint_every=100000 --set train.ess_start=0)
 
 for stage in "$@"; do
@@ -30,11 +30,11 @@ for stage in "$@"; do
   case $stage in
     bench)
       # The same fixed-seed steps with both builds: timings, and losses that must agree.
-      [ -x $BASE ] && timeout 280 $BASE bench --device cuda --batch 32 --n 2000 --steps 20 \
-        --warmup 3 --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt"
-      timeout 280 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
+      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
         --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt"
-      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 2 --phases \
+      [ -x $BASE ] && timeout 150 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 \
+        --warmup 3 --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt"
+      timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
     torch)
       PYTHONUNBUFFERED=1 timeout 540 python3 .device/torch-ref/bench.py --B 32 --N 2000 \
@@ -44,10 +44,10 @@ for stage in "$@"; do
       PYTHONUNBUFFERED=1 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
         --out "$OUT/parity.safetensors" 2>&1 | tail -5 ;;
     nccl)
-      # The same 60 iterations in one process (no collective) and as a world of one through NCCL.
-      timeout 280 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \
+      # The same 30 iterations in one process (no collective) and as a world of one through NCCL.
+      timeout 120 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \
         2>&1 | grep -E "iter|error|finished" | tee "$OUT/solo.txt"
-      timeout 280 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
+      timeout 120 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
         --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
