@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: bench torch parity nccl
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt base phases torch parity nccl
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -28,26 +28,28 @@ SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.trai
 for stage in "$@"; do
   echo "=== $stage"
   case $stage in
-    bench)
-      # The same fixed-seed steps with both builds: timings, and losses that must agree.
-      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
-        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt"
-      [ -x $BASE ] && timeout 150 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 \
-        --warmup 3 --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt"
+    opt)
+      timeout 150 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
+        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
+    base)
+      # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
+      timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
+        --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
+    phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
     torch)
-      PYTHONUNBUFFERED=1 timeout 540 python3 .device/torch-ref/bench.py --B 32 --N 2000 \
-        --modes eager,tf32,compile,bf16 --steps 20 --budget_s 500 --json "$OUT/torch_bench.json" \
-        2>&1 | tee "$OUT/torch_bench.txt" ;;
+      PYTHONUNBUFFERED=1 timeout $((${TORCH_BUDGET:-500} + 30)) python3 .device/torch-ref/bench.py \
+        --B 32 --N 2000 --modes "${TORCH_MODES:-eager,tf32,compile,bf16}" --steps 20 \
+        --budget_s "${TORCH_BUDGET:-500}" --json "$OUT/torch_bench.json" 2>&1 | tee "$OUT/torch_bench.txt" ;;
     parity)
-      PYTHONUNBUFFERED=1 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
+      PYTHONUNBUFFERED=1 timeout 60 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
         --out "$OUT/parity.safetensors" 2>&1 | tail -5 ;;
     nccl)
       # The same 30 iterations in one process (no collective) and as a world of one through NCCL.
-      timeout 120 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \
+      timeout 75 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \
         2>&1 | grep -E "iter|error|finished" | tee "$OUT/solo.txt"
-      timeout 120 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
+      timeout 75 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
         --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
