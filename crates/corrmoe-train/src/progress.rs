@@ -51,6 +51,9 @@ impl Progress {
 
     /// Every step; `line` asks for a plain log line (when there is no bar).
     pub fn step(&self, s: &Step, line: bool) {
+        if self.bar.is_none() && (!line || self.quiet) {
+            return;
+        }
         let reduce = s
             .allreduce
             .map(|d| format!(" | all-reduce {:.1} ms", d.as_secs_f64() * 1e3))
@@ -64,7 +67,7 @@ impl Progress {
                 bar.set_position(s.iteration);
                 bar.set_message(msg);
             }
-            None if line && !self.quiet => {
+            None => {
                 let rate = self.rate(s.iteration);
                 let eta = (self.total.saturating_sub(s.iteration)) as f64 / rate.max(1e-9);
                 eprintln!(
@@ -74,7 +77,6 @@ impl Progress {
                     hms(eta)
                 );
             }
-            None => {}
         }
     }
 
