@@ -527,9 +527,7 @@ fn accept_until(listener: &TcpListener, deadline: Instant) -> io::Result<TcpStre
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rendezvous::StoreServer;
     use burn::tensor::Device;
-    use std::sync::Arc;
 
     /// Runs `f` on `world` ranks (threads) joined in a ring over loopback.
     fn on_ring<T: Send + 'static>(
@@ -537,31 +535,9 @@ mod tests {
         timeout: Duration,
         f: impl Fn(TcpRing) -> T + Send + Sync + 'static,
     ) -> Vec<T> {
-        let server = StoreServer::bind("127.0.0.1:0".parse().unwrap()).unwrap();
-        let port = server.local_addr().port();
-        let mut server = Some(server);
-        let f = Arc::new(f);
-        let threads: Vec<_> = (0..world)
-            .map(|rank| {
-                let (f, server) = (f.clone(), if rank == 0 { server.take() } else { None });
-                std::thread::spawn(move || {
-                    let config = RendezvousConfig {
-                        master_addr: "127.0.0.1".into(),
-                        master_port: port,
-                        rank,
-                        world_size: world,
-                        timeout: Duration::from_secs(20),
-                    };
-                    let rdzv = match server {
-                        Some(s) => Rendezvous::join_hosting(s, config),
-                        None => Rendezvous::join(config),
-                    }
-                    .unwrap();
-                    f(TcpRing::connect(rdzv, timeout).unwrap())
-                })
-            })
-            .collect();
-        threads.into_iter().map(|t| t.join().unwrap()).collect()
+        crate::rendezvous::on_threads(world, Duration::from_secs(20), move |rdzv| {
+            f(TcpRing::connect(rdzv, timeout).unwrap())
+        })
     }
 
     /// Deterministic values in [-1, 1) that differ per rank and bucket.

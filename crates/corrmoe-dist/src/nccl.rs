@@ -467,7 +467,6 @@ mod tests {
     //! On a GPU machine: `cargo test -p corrmoe-dist --features cuda -- --ignored nccl`
     //! (libnccl.so must be loadable, see the module docs).
     use super::*;
-    use crate::rendezvous::{RendezvousConfig, StoreServer};
     use burn::tensor::{Device, TensorData};
 
     fn values(rank: usize, len: usize) -> Vec<f32> {
@@ -488,32 +487,11 @@ mod tests {
         world: usize,
         f: impl Fn(Nccl, Device) -> T + Send + Sync + 'static,
     ) -> Vec<T> {
-        let server = StoreServer::bind("127.0.0.1:0".parse().unwrap()).unwrap();
-        let port = server.local_addr().port();
-        let mut server = Some(server);
-        let f = std::sync::Arc::new(f);
-        let threads: Vec<_> = (0..world)
-            .map(|rank| {
-                let (f, server) = (f.clone(), if rank == 0 { server.take() } else { None });
-                std::thread::spawn(move || {
-                    let config = RendezvousConfig {
-                        master_addr: "127.0.0.1".into(),
-                        master_port: port,
-                        rank,
-                        world_size: world,
-                        timeout: Duration::from_secs(60),
-                    };
-                    let rdzv = match server {
-                        Some(s) => Rendezvous::join_hosting(s, config),
-                        None => Rendezvous::join(config),
-                    }
-                    .unwrap();
-                    let nccl = Nccl::connect(rdzv, rank, Duration::from_secs(60)).unwrap();
-                    f(nccl, Device::cuda(rank))
-                })
-            })
-            .collect();
-        threads.into_iter().map(|t| t.join().unwrap()).collect()
+        crate::rendezvous::on_threads(world, Duration::from_secs(60), move |rdzv| {
+            let rank = rdzv.rank();
+            let nccl = Nccl::connect(rdzv, rank, Duration::from_secs(60)).unwrap();
+            f(nccl, Device::cuda(rank))
+        })
     }
 
     const SIZES: [usize; 5] = [1, 3, 1000, 65_537, 25 << 18];

@@ -778,6 +778,40 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// Tests: `f` on `world` ranks (threads) met at a store on a free loopback port.
+#[cfg(test)]
+pub(crate) fn on_threads<T: Send + 'static>(
+    world: usize,
+    timeout: Duration,
+    f: impl Fn(Rendezvous) -> T + Send + Sync + 'static,
+) -> Vec<T> {
+    let server = StoreServer::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+    let port = server.local_addr().port();
+    let mut server = Some(server);
+    let f = std::sync::Arc::new(f);
+    let threads: Vec<_> = (0..world)
+        .map(|rank| {
+            let (f, server) = (f.clone(), if rank == 0 { server.take() } else { None });
+            std::thread::spawn(move || {
+                let config = RendezvousConfig {
+                    master_addr: "127.0.0.1".into(),
+                    master_port: port,
+                    rank,
+                    world_size: world,
+                    timeout,
+                };
+                let rdzv = match server {
+                    Some(s) => Rendezvous::join_hosting(s, config),
+                    None => Rendezvous::join(config),
+                }
+                .unwrap();
+                f(rdzv)
+            })
+        })
+        .collect();
+    threads.into_iter().map(|t| t.join().unwrap()).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
