@@ -198,9 +198,11 @@ fn synth_writes_a_dump_that_reads_back() {
         tmp.path(),
     ));
     assert!(text.contains("wrote 3 pairs"), "{text}");
-    let dump = corrmoe_data::Dump::open(&out, 8).unwrap();
-    assert_eq!(dump.len(), 3);
-    let pair = dump.read_pair(0).unwrap();
+    let (len, pair) = with_hdf5(|| {
+        let dump = corrmoe_data::Dump::open(&out, 8).unwrap();
+        (dump.len(), dump.read_pair(0).unwrap())
+    });
+    assert_eq!(len, 3);
     assert_eq!(pair.xs.len(), 200);
     assert!(
         (pair.inlier_ratio() - 0.6).abs() < 0.1,

@@ -5,7 +5,6 @@ mod common;
 
 use std::net::TcpListener;
 use std::path::Path;
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use burn::prelude::Device;
@@ -152,22 +151,18 @@ fn a_rank_that_never_joins_is_named_in_a_timeout_error() {
         .unwrap()
         .port();
     let start = Instant::now();
-    let out = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .args([
-            exp.to_str().unwrap(),
-            "--set",
-            "dist.rendezvous_timeout_s=2",
-        ])
-        .current_dir(tmp.path())
-        .envs([
-            ("RANK", "0"),
-            ("LOCAL_RANK", "0"),
-            ("WORLD_SIZE", "2"),
-            ("MASTER_ADDR", "127.0.0.1"),
-            ("MASTER_PORT", &port.to_string()),
-        ])
-        .output()
-        .unwrap();
+    let mut cmd = command(
+        &[exp.to_str().unwrap(), "--set", "dist.rendezvous_timeout_s=2"],
+        tmp.path(),
+    );
+    cmd.envs([
+        ("RANK", "0"),
+        ("LOCAL_RANK", "0"),
+        ("WORLD_SIZE", "2"),
+        ("MASTER_ADDR", "127.0.0.1"),
+        ("MASTER_PORT", &port.to_string()),
+    ]);
+    let out = run(&mut cmd);
     let text = failed(&out);
     assert!(text.contains("ranks [1] did not arrive within 2"), "{text}");
     assert!(

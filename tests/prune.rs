@@ -29,8 +29,15 @@ fn read_json(path: &Path) -> Value {
 }
 
 fn fixture_pairs(count: usize) -> Vec<Pair> {
-    let dump = Dump::open(fixture(), 0).unwrap();
-    (0..count).map(|i| dump.read_pair(i).unwrap()).collect()
+    with_hdf5(|| {
+        let dump = Dump::open(fixture(), 0).unwrap();
+        (0..count).map(|i| dump.read_pair(i).unwrap()).collect()
+    })
+}
+
+/// Writes `pairs` as a dump at `path`.
+fn dump(path: PathBuf, pairs: &[Pair]) {
+    with_hdf5(|| write_dump(path, pairs)).unwrap();
 }
 
 fn floats(v: &Value) -> Vec<f64> {
@@ -226,7 +233,7 @@ fn a_text_file_with_intrinsics_gives_the_result_of_the_equivalent_dump() {
     let run = trained(tmp.path());
     let run = run.to_str().unwrap();
     let pair = fixture_pairs(1).remove(0);
-    write_dump(tmp.path().join("one.h5"), std::slice::from_ref(&pair)).unwrap();
+    dump(tmp.path().join("one.h5"), std::slice::from_ref(&pair));
     let (k1, k2) = (
         [1024.0, 512.0, 320.0, 240.0],
         [2048.0, 1024.0, 300.0, 200.0],
@@ -294,9 +301,14 @@ fn a_text_file_with_intrinsics_gives_the_result_of_the_equivalent_dump() {
     );
     assert_eq!(cams["name"], "matches.txt");
 
-    let file = hdf5::File::open(tmp.path().join("text.h5")).unwrap();
-    let g = file.group("0").unwrap();
-    let read = |key: &str| -> Vec<f64> { g.dataset(key).unwrap().read_raw::<f64>().unwrap() };
+    let written: std::collections::HashMap<&str, Vec<f64>> = with_hdf5(|| {
+        let file = hdf5::File::open(tmp.path().join("text.h5")).unwrap();
+        let g = file.group("0").unwrap();
+        ["mask", "weights", "e_hat", "R", "t"]
+            .map(|key| (key, g.dataset(key).unwrap().read_raw::<f64>().unwrap()))
+            .into()
+    });
+    let read = |key: &str| written[key].clone();
     let mask: Vec<bool> = read("mask").iter().map(|&m| m == 1.0).collect();
     same_mask(&mask, &bools(&dump["mask"]), "HDF5 mask");
     assert!(mask.iter().any(|&m| m) && mask.iter().any(|&m| !m));
@@ -312,7 +324,7 @@ fn exported_safetensors_round_trip_the_parameters() {
     let tmp = tempfile::tempdir().unwrap();
     let run = trained(tmp.path());
     let run_s = run.to_str().unwrap();
-    write_dump(tmp.path().join("two.h5"), &fixture_pairs(2)).unwrap();
+    dump(tmp.path().join("two.h5"), &fixture_pairs(2));
     ok(&launch(
         &["export", run_s, "--out", "m.safetensors"],
         tmp.path(),
@@ -364,7 +376,7 @@ fn a_pair_too_small_is_an_error_naming_it_or_skipped() {
     small.ys.truncate(20);
     small.name = Some("small pair".into());
     pairs.insert(1, small);
-    write_dump(tmp.path().join("three.h5"), &pairs).unwrap();
+    dump(tmp.path().join("three.h5"), &pairs);
     std::fs::write(tmp.path().join("out.json"), "old").unwrap();
     let before = std::fs::read_dir(tmp.path()).unwrap().count();
 

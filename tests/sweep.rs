@@ -129,14 +129,10 @@ fn a_slurm_array_task_runs_its_member_alone() {
     let tmp = tempfile::tempdir().unwrap();
     let file = sweep_file(tmp.path(), "array");
     let dir = tmp.path().join("array");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .arg(&file)
-        .current_dir(tmp.path())
-        .env_remove("RANK")
-        .env_remove("WORLD_SIZE")
-        .env("SLURM_ARRAY_TASK_ID", "2")
-        .output()
-        .unwrap();
+    let member = |task: &str| {
+        run(command(&[file.to_str().unwrap()], tmp.path()).env("SLURM_ARRAY_TASK_ID", task))
+    };
+    let out = member("2");
     let text = ok(&out);
     assert!(
         text.contains("sweep member 2 of 4: experts-3_stack_depth-1"),
@@ -149,11 +145,5 @@ fn a_slurm_array_task_runs_its_member_alone() {
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .collect();
     assert_eq!(ran, ["experts-3_stack_depth-1"], "{text}");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .arg(&file)
-        .current_dir(tmp.path())
-        .env("SLURM_ARRAY_TASK_ID", "4")
-        .output()
-        .unwrap();
-    assert!(failed(&out).contains("the sweep has 4 members"));
+    assert!(failed(&member("4")).contains("the sweep has 4 members"));
 }

@@ -3,28 +3,54 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
 
-pub fn launch(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .args(args)
+/// Held while this test process has an HDF5 file open and while it spawns a child.
+///
+/// The HDF5 C library opens files without `O_CLOEXEC` and locks them with `flock`, so a
+/// child spawned (by a parallel test) while a dump is open inherits the descriptor and
+/// its lock, and every later `corrmoe-launch` that opens the file fails with EAGAIN.
+static HDF5_OR_SPAWN: Mutex<()> = Mutex::new(());
+
+/// Runs `f` (which opens HDF5 files and closes them again) while no child is spawned.
+pub fn with_hdf5<T>(f: impl FnOnce() -> T) -> T {
+    let _guard = HDF5_OR_SPAWN.lock().unwrap_or_else(|e| e.into_inner());
+    f()
+}
+
+/// Spawns `cmd` while no HDF5 file of this process is open.
+pub fn spawn(cmd: &mut Command) -> Child {
+    let _guard = HDF5_OR_SPAWN.lock().unwrap_or_else(|e| e.into_inner());
+    cmd.spawn().expect("corrmoe-launch starts")
+}
+
+/// Runs `cmd` to the end and collects its output.
+pub fn run(cmd: &mut Command) -> Output {
+    let child = spawn(cmd.stdout(Stdio::piped()).stderr(Stdio::piped()));
+    child.wait_with_output().expect("corrmoe-launch runs")
+}
+
+/// `corrmoe-launch` outside any torchrun environment the tests themselves run in.
+pub fn command(args: &[&str], cwd: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"));
+    cmd.args(args)
         .current_dir(cwd)
         .env_remove("RANK")
-        .env_remove("WORLD_SIZE")
-        .output()
-        .expect("corrmoe-launch runs")
+        .env_remove("WORLD_SIZE");
+    cmd
+}
+
+pub fn launch(args: &[&str], cwd: &Path) -> Output {
+    run(&mut command(args, cwd))
 }
 
 /// `corrmoe-launch args` in the background, its output discarded.
 pub fn spawn_quiet(args: &[&str], cwd: &Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_corrmoe-launch"))
-        .args(args)
-        .current_dir(cwd)
-        .env_remove("RANK")
-        .env_remove("WORLD_SIZE")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("corrmoe-launch starts")
+    spawn(
+        command(args, cwd)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null()),
+    )
 }
 
 pub fn ok(out: &Output) -> String {

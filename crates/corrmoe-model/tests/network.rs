@@ -107,8 +107,9 @@ fn params_without_gradient(gate: Gate, top_k: usize) -> (usize, Vec<String>) {
 
 #[test]
 fn every_parameter_gets_a_gradient() {
-    // top-2: every expert serves some tokens and the masked softmax over two logits trains the router
-    let (seen, missing) = params_without_gradient(Gate::Paper, 2);
+    // top-3 of 3: every expert serves every sample and the softmax over three logits trains the
+    // router. (Under top-2, whether some sample picks each expert depends on the initialisation.)
+    let (seen, missing) = params_without_gradient(Gate::Paper, 3);
     assert!(seen > 100, "visited {seen} parameters");
     assert!(missing.is_empty(), "no gradient for {missing:?}");
 }
