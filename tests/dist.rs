@@ -152,7 +152,11 @@ fn a_rank_that_never_joins_is_named_in_a_timeout_error() {
         .port();
     let start = Instant::now();
     let mut cmd = command(
-        &[exp.to_str().unwrap(), "--set", "dist.rendezvous_timeout_s=2"],
+        &[
+            exp.to_str().unwrap(),
+            "--set",
+            "dist.rendezvous_timeout_s=2",
+        ],
         tmp.path(),
     );
     cmd.envs([

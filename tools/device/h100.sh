@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt base phases torch parity nccl
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt base phases torch nccl
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -42,9 +42,6 @@ for stage in "$@"; do
       PYTHONUNBUFFERED=1 timeout $((${TORCH_BUDGET:-500} + 30)) python3 .device/torch-ref/bench.py \
         --B 32 --N 2000 --modes "${TORCH_MODES:-eager,tf32,compile,bf16}" --steps 20 \
         --budget_s "${TORCH_BUDGET:-500}" --json "$OUT/torch_bench.json" 2>&1 | tee "$OUT/torch_bench.txt" ;;
-    parity)
-      PYTHONUNBUFFERED=1 timeout 60 python3 tools/parity/export_fixture.py --ref .device/torch-ref \
-        --out "$OUT/parity.safetensors" 2>&1 | tail -5 ;;
     nccl)
       # The same 30 iterations in one process (no collective) and as a world of one through NCCL.
       timeout 75 $BIN experiments/yfcc.toml --device cuda "${SYN[@]}" --set 'run.dir="/tmp/solo"' \

@@ -8,7 +8,9 @@ safetensors file holding
   * the input `input.xs` [B,N,4], `input.ys` [B,N] and the reference outputs `output.*`.
 It also prints the model's configuration as TOML for the test to build the same network.
 
-Usage: python3 export_fixture.py --ref <dir with corrmoe_ref.py> --out fixture.safetensors
+Usage (CPU is enough; needs torch and numpy):
+  python3 tools/parity/export_fixture.py --ref ../shared/tools/torch-ref \
+      --out crates/corrmoe-model/tests/fixtures/parity.safetensors
 """
 import argparse
 import math
