@@ -51,11 +51,16 @@ fn knn_equals_brute_force() {
 
 #[test]
 fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
-    let device = Device::flex();
+    // values and gradients (for the input and the weight) under a random linear functional
+    let device = Device::flex().autodiff();
     let (b, n, c, k) = (2, 30, 8, 6);
     let mdab = Mdab::new(c, k, &device);
-    let x = tensor3(&random(2, b * n * c), [b, n, c], &device);
-    let idx = knn_indices(x.clone(), k);
+    let x = tensor3(&random(2, b * n * c), [b, n, c], &device).require_grad();
+    let idx = knn_indices(x.clone().detach(), k);
+    let probe = Tensor::<4>::from_data(
+        TensorData::new(random(3, b * n * k * c), [b, n, k, c]),
+        &device,
+    );
     let centre: Tensor<4> = x.clone().reshape([b, n, 1, c]).expand([b, n, k, c]);
     let edges = Tensor::cat(
         vec![
@@ -64,12 +69,31 @@ fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
         ],
         3,
     );
-    let want: Vec<f32> = mdab.embed.forward(edges).into_data().try_to_vec().unwrap();
-    let got: Vec<f32> = mdab.embed_edges(x, idx).into_data().try_to_vec().unwrap();
-    assert_eq!(got.len(), b * n * k * c);
-    for (g, w) in got.iter().zip(&want) {
-        assert!((g - w).abs() < 1e-5, "{g} vs {w}");
-    }
+    let explicit = mdab.embed.forward(edges);
+    let factored = mdab.embed_edges(x.clone(), idx);
+    let grads = |out: Tensor<4>| {
+        let g = (out * probe.clone()).sum().backward();
+        let weight = mdab.embed.weight.val().grad(&g).unwrap();
+        (values(x.grad(&g).unwrap()), values(weight))
+    };
+    let close = |what: &str, got: &[f32], want: &[f32]| {
+        assert_eq!(got.len(), want.len(), "{what}");
+        for (g, w) in got.iter().zip(want) {
+            assert!(
+                (g - w).abs() < 1e-4 * w.abs().max(1.0),
+                "{what}: {g} vs {w}"
+            );
+        }
+    };
+    assert_eq!(factored.dims(), [b, n, k, c]);
+    close(
+        "values",
+        &values(factored.clone()),
+        &values(explicit.clone()),
+    );
+    let ((gx, gw), (wx, ww)) = (grads(factored), grads(explicit));
+    close("d/dx", &gx, &wx);
+    close("d/dW", &gw, &ww);
 }
 
 fn host_linear(x: &[f64], w: &[f32], bias: &[f32], cin: usize, cout: usize) -> Vec<f64> {
