@@ -18,8 +18,8 @@ pub use device::DeviceSpec;
 pub use error::ConfigError;
 pub use load::{ENV_PREFIX, Loader};
 pub use schema::{
-    DataConfig, DataSource, DistConfig, EvalConfig, Experiment, Gate, ModelConfig, PmixConfig,
-    RunConfig, SELECT_METRICS, SweepConfig, SyntheticConfig, TrainConfig,
+    DataConfig, DataSource, Dispatch, DistConfig, EvalConfig, Experiment, Gate, ModelConfig,
+    PmixConfig, RunConfig, SELECT_METRICS, SweepConfig, SyntheticConfig, TrainConfig,
 };
 pub use sweep::SweepMember;
 pub use validate::Split;
@@ -45,6 +45,7 @@ pub fn model_diff(a: &ModelConfig, b: &ModelConfig) -> Vec<String> {
         let mut out = Vec::new();
         let v = figment::value::Value::serialize(m).expect("a ModelConfig serialises");
         flat("model".into(), v, &mut out);
+        out.retain(|(k, _)| k != "model.dispatch"); // the same network either way
         out
     };
     let (la, lb) = (leaves(a), leaves(b));

@@ -128,6 +128,19 @@ pub enum Gate {
     Switch,
 }
 
+/// How tokens reach their experts: the same outputs either way, a speed choice (so a resume
+/// may change it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Dispatch {
+    /// Each expert runs on the tokens routed to it only: top_k/E of the expert FLOPs, at the
+    /// cost of reading the routing back to the host once per layer.
+    #[default]
+    Sparse,
+    /// Every expert runs on every token and the gate weights select; no readback.
+    Dense,
+}
+
 /// Network knobs (spec §2). A resume refuses any change here (see [`crate::model_diff`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -149,6 +162,7 @@ pub struct ModelConfig {
     /// FlowAttention heads H (must divide `width`).
     pub heads: usize,
     pub gate: Gate,
+    pub dispatch: Dispatch,
     /// OA filters in the implicit branch.
     pub oa_filters: usize,
     /// ResBlocks after the stem's first conv (0 = a literal single perceptron layer).
@@ -178,6 +192,7 @@ impl Default for ModelConfig {
             width: 256,
             heads: 4,
             gate: Gate::Paper,
+            dispatch: Dispatch::Sparse,
             oa_filters: 2,
             stem_resblocks: 4,
             expert_mult: 2,

@@ -9,7 +9,7 @@ use burn::tensor::activation::{gelu, softmax};
 
 use crate::flow_attention::FlowAttention;
 use crate::layers::linear;
-use corrmoe_config::{Gate, ModelConfig};
+use corrmoe_config::{Dispatch, Gate, ModelConfig};
 
 /// A position-wise FFN `D -> mult*D -> D` with GELU ([CHOICE] 16).
 #[derive(Module, Debug)]
@@ -19,7 +19,7 @@ pub struct Expert {
 }
 
 impl Expert {
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         self.fc2.forward(gelu(self.fc1.forward(x)))
     }
 }
@@ -36,6 +36,8 @@ pub struct Moe {
     pub experts: Vec<Expert>,
     pub top_k: usize,
     pub switch_gate: bool,
+    /// `Dispatch::Dense`: every expert on every token.
+    pub dense: bool,
 }
 
 /// What the router decided, for the caller's statistics.
@@ -58,6 +60,7 @@ impl Moe {
                 .collect(),
             top_k: cfg.top_k,
             switch_gate: cfg.gate == Gate::Switch,
+            dense: cfg.dispatch == Dispatch::Dense,
         }
     }
 
@@ -80,20 +83,51 @@ impl Moe {
         (full, Routing { selected })
     }
 
-    /// `[B, N, D] -> [B, N, D]`; every expert runs densely and the weights select (numerically
-    /// identical to sparse dispatch).
+    /// `[B, N, D] -> [B, N, D]`: a token's output is the weighted sum, in expert order, of its
+    /// selected experts' outputs. Sparse dispatch runs each expert on its own tokens only
+    /// (top-k/E of the dense FLOPs; the routing is read back once per layer to size the
+    /// groups); dense dispatch runs every expert on every token and lets the zero weights select.
     pub fn forward(&self, x: Tensor<3>) -> (Tensor<3>, Routing) {
         let (w, routing) = self.weights(self.logits(x.clone()));
-        let [b, n, e] = w.dims();
-        let y = self
-            .experts
-            .iter()
-            .enumerate()
-            .map(|(i, ex)| ex.forward(x.clone()) * w.clone().slice([0..b, 0..n, i..i + 1]))
-            .reduce(|a, c| a + c)
-            .expect("at least one expert");
-        debug_assert_eq!(e, self.experts.len());
-        (y, routing)
+        if self.dense {
+            let [b, n, _] = w.dims();
+            let y = self
+                .experts
+                .iter()
+                .enumerate()
+                .map(|(i, ex)| ex.forward(x.clone()) * w.clone().slice([0..b, 0..n, i..i + 1]))
+                .reduce(|a, c| a + c)
+                .expect("at least one expert");
+            return (y, routing);
+        }
+        let [b, n, d] = x.dims();
+        let e = self.experts.len();
+        let (x, w) = (x.reshape([b * n, d]), w.reshape([b * n, e]));
+        let chosen: Vec<i64> = routing
+            .selected
+            .clone()
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec()
+            .expect("routing indices are integers");
+        let mut y = x.zeros_like();
+        for (i, expert) in self.experts.iter().enumerate() {
+            let rows: Vec<i64> = chosen
+                .chunks_exact(self.top_k)
+                .zip(0i64..)
+                .filter(|(picks, _)| picks.contains(&(i as i64)))
+                .map(|(_, t)| t)
+                .collect();
+            if rows.is_empty() {
+                continue;
+            }
+            let m = rows.len();
+            let idx = Tensor::<1, Int>::from_data(TensorData::new(rows, [m]), &y.device());
+            let weight = w.clone().select(0, idx.clone()).slice([0..m, i..i + 1]);
+            let out = expert.forward(x.clone().select(0, idx.clone())) * weight;
+            y = y.select_assign(0, idx, out, IndexingUpdateOp::Add);
+        }
+        (y.reshape([b, n, d]), routing)
     }
 }
 

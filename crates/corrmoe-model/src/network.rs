@@ -55,12 +55,25 @@ fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
 }
 
 impl CorrMoe {
+    ///
+    /// Every parameter is initialised here, in module order, from the device's RNG. (burn
+    /// initialises parameters lazily, at first use: the order of first use would decide the
+    /// values, and with sparse expert dispatch that order depends on the data, so ranks and
+    /// runs with the same seed would start from different networks.)
     pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
-        Self {
+        struct Materialise;
+        impl ModuleVisitor for Materialise {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        let model = Self {
             stage1: PruningStage::new(cfg, 4, cfg.k[0], false, device),
             stage2: PruningStage::new(cfg, 6, cfg.k[1], true, device),
             prune_ratio: cfg.prune_ratio,
-        }
+        };
+        model.visit(&mut Materialise);
+        model
     }
 
     /// Trainable parameters (batch-norm running statistics are state, not parameters); the

@@ -246,6 +246,80 @@ fn top_k_routing_picks_the_largest_logits_and_honours_k() {
 }
 
 #[test]
+fn sparse_dispatch_equals_every_expert_run_densely() {
+    // values, and gradients for the input, the router and every expert, under a random functional
+    let device = Device::flex().autodiff();
+    let (b, n, d) = (2, 40, 8);
+    // scale 1: at initialisation most tokens pick the same expert, so some experts get none
+    let cases = [
+        (1, Gate::Paper, 20.0),
+        (2, Gate::Paper, 20.0),
+        (1, Gate::Switch, 20.0),
+        (1, Gate::Paper, 1.0),
+        (2, Gate::Switch, 1.0),
+    ];
+    for (top_k, gate, scale) in cases {
+        let cfg = corrmoe_config::ModelConfig {
+            width: d,
+            experts: 4,
+            top_k,
+            gate,
+            router_div: 2,
+            ..Default::default()
+        };
+        let mut moe = Moe::new(&cfg, &device);
+        assert!(!moe.dense, "sparse dispatch is the default");
+        // large inputs, so that the router's logits differ between tokens more than its biases
+        let big: Vec<f32> = random(4, b * n * d).iter().map(|v| v * scale).collect();
+        let x = tensor3(&big, [b, n, d], &device).require_grad();
+        let probe = tensor3(&random(5, b * n * d), [b, n, d], &device);
+        let (sparse, routing) = moe.forward(x.clone());
+        moe.dense = true;
+        let (dense, _) = moe.forward(x.clone());
+        let used: std::collections::BTreeSet<i64> = routing
+            .selected
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .unwrap()
+            .into_iter()
+            .collect();
+        assert!(
+            scale == 1.0 || used.len() > 1,
+            "top-{top_k}: the tokens use several experts"
+        );
+        let grads = |y: Tensor<3>| {
+            let g = (y * probe.clone()).sum().backward();
+            let mut all = values(x.grad(&g).unwrap());
+            // no gradient (an expert no token chose) counts as a zero gradient
+            let mut add = |l: &burn::nn::Linear| {
+                let w = l.weight.val();
+                let zero = || vec![0.0; w.shape().num_elements()];
+                all.extend(w.grad(&g).map(values).unwrap_or_else(zero));
+            };
+            add(&moe.router1);
+            add(&moe.router2);
+            for ex in &moe.experts {
+                add(&ex.fc1);
+                add(&ex.fc2);
+            }
+            all
+        };
+        let close = |what: &str, got: &[f32], want: &[f32]| {
+            assert_eq!(got.len(), want.len(), "top-{top_k} {gate:?} {what}");
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (g - w).abs() < 1e-5 * w.abs().max(1.0),
+                    "{what}: {g} vs {w}"
+                );
+            }
+        };
+        close("values", &values(sparse.clone()), &values(dense.clone()));
+        close("gradients", &grads(sparse), &grads(dense));
+    }
+}
+
+#[test]
 fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_training() {
     let (b, n, c) = (3, 50, 4);
     let x = random(9, b * n * c);
