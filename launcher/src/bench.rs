@@ -18,7 +18,8 @@ use rand::SeedableRng;
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Experiment whose model and loss settings to use (default: the paper's configuration).
+    /// Experiment whose model and loss settings to use (default: the paper's configuration;
+    /// `--set` applies to either, e.g. `--set model.dispatch="dense"`).
     #[arg(long)]
     pub experiment: Option<PathBuf>,
     #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -57,11 +58,10 @@ fn peak_gib(dev: &Device) -> Option<f64> {
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let exp = match &args.experiment {
         Some(p) => Experiment::load(p, &args.set)?,
-        None => {
-            let mut e = Experiment::default();
-            e.data.n = args.n;
-            e
-        }
+        // the paper's defaults, with the environment's and `--set` overrides
+        None => corrmoe_config::Loader::from_process_env()
+            .set(&args.set)
+            .load_str("<bench defaults>", &format!("[data]\nn = {}\n", args.n))?,
     };
     let spec: DeviceSpec = args.device.parse()?;
     let plain = device(&spec)?;
