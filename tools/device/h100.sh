@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt base phases torch nccl
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt dense base phases torch nccl
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -31,6 +31,10 @@ for stage in "$@"; do
     opt)
       timeout 150 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
         --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
+    dense)
+      # The same steps with every expert run on every token (model.dispatch = "dense").
+      timeout 150 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
+        --set 'model.dispatch="dense"' --json "$OUT/dense_bench.json" 2>&1 | tee "$OUT/dense_bench.txt" ;;
     base)
       # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
       timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
