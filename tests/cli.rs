@@ -210,3 +210,40 @@ fn synth_writes_a_dump_that_reads_back() {
         pair.inlier_ratio()
     );
 }
+
+#[test]
+fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut args = vec![
+        "bench", "--batch", "2", "--n", "64", "--steps", "1", "--warmup", "0", "--json", "b.json",
+    ];
+    for set in [
+        "model.channels=8",
+        "model.clusters=4",
+        "model.width=16",
+        "model.stack_depth=1",
+        "model.heads=2",
+        "model.stem_resblocks=1",
+        "model.dispatch=\"dense\"",
+    ] {
+        args.extend(["--set", set]);
+    }
+    let text = ok(&launch(&args, tmp.path()));
+    for row in [
+        "| train (fwd+loss+bwd+adam) |",
+        "| infer (B=1) |",
+        "| prune (B=2",
+    ] {
+        assert!(text.contains(row), "{row} in\n{text}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join("b.json")).unwrap()).unwrap();
+    assert!(json["train_ms"].as_f64().unwrap() > 0.0, "{json}");
+    assert!(json["prune_pairs_per_s"].as_f64().unwrap() > 0.0, "{json}");
+    assert_eq!(json["losses"].as_array().unwrap().len(), 1);
+    let bad = failed(&launch(
+        &["bench", "--set", "model.dispatch=\"fast\""],
+        tmp.path(),
+    ));
+    assert!(bad.contains("model.dispatch"), "{bad}");
+}
