@@ -13,6 +13,14 @@ use corrmoe_model::pmix::{PmixDraw, mix};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Equal lengths and `|got - want| < tol * max(|want|, 1)` elementwise.
+fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < tol * w.abs().max(1.0), "{what}: {g} vs {w}");
+    }
+}
+
 fn random(seed: u64, len: usize) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..len).map(|_| rng.random_range(-1.0..1.0)).collect()
@@ -76,15 +84,7 @@ fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
         let weight = mdab.embed.weight.val().grad(&g).unwrap();
         (values(x.grad(&g).unwrap()), values(weight))
     };
-    let close = |what: &str, got: &[f32], want: &[f32]| {
-        assert_eq!(got.len(), want.len(), "{what}");
-        for (g, w) in got.iter().zip(want) {
-            assert!(
-                (g - w).abs() < 1e-4 * w.abs().max(1.0),
-                "{what}: {g} vs {w}"
-            );
-        }
-    };
+    let close = |what: &str, got: &[f32], want: &[f32]| assert_close(what, got, want, 1e-4);
     assert_eq!(factored.dims(), [b, n, k, c]);
     close(
         "values",
@@ -305,14 +305,9 @@ fn sparse_dispatch_equals_every_expert_run_densely() {
             }
             all
         };
+        let case = format!("top-{top_k} {gate:?}");
         let close = |what: &str, got: &[f32], want: &[f32]| {
-            assert_eq!(got.len(), want.len(), "top-{top_k} {gate:?} {what}");
-            for (g, w) in got.iter().zip(want) {
-                assert!(
-                    (g - w).abs() < 1e-5 * w.abs().max(1.0),
-                    "{what}: {g} vs {w}"
-                );
-            }
+            assert_close(&format!("{case} {what}"), got, want, 1e-5)
         };
         close("values", &values(sparse.clone()), &values(dense.clone()));
         close("gradients", &grads(sparse), &grads(dense));
