@@ -86,7 +86,21 @@ enum Command {
     Summary { sweep_dir: PathBuf },
 }
 
+/// The CPU backend allocates a fresh buffer for most ops. glibc serves large ones with `mmap` and
+/// unmaps them at free, so the kernel zeroes new pages for every op (30-45% of a CPU training step
+/// under `perf`). Keep freed memory in the heap for reuse instead, as a GPU memory pool does
+/// (measured: 4.3-9.1 s -> 3.6-3.8 s per step at B=4, N=500 on 2 cores).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Info { path, set }) => commands::info(&path, &set),
