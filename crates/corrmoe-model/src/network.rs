@@ -55,6 +55,7 @@ fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
 }
 
 impl CorrMoe {
+    /// The network of `cfg` on `device`.
     ///
     /// Every parameter is initialised here, in module order, from the device's RNG. (burn
     /// initialises parameters lazily, at first use: the order of first use would decide the
