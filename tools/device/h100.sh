@@ -9,9 +9,13 @@ cd "$(dirname "$0")/../.."
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 
 # NVRTC compiles cubecl's CUDA C++ at run time and needs CUDA's headers.
-export CUDA_PATH="${CUDA_PATH:-$(dirname "$(dirname "$(command -v nvcc)")")}"
+nvcc=$(command -v nvcc || echo /usr/local/cuda/bin/nvcc)
+export CUDA_PATH="${CUDA_PATH:-$(dirname "$(dirname "$(readlink -f "$nvcc")")")}"
+echo "CUDA_PATH=$CUDA_PATH"; ls "$CUDA_PATH/include/cuda.h" || echo "no CUDA headers under $CUDA_PATH"
 # cudarc opens libnccl.so; PyTorch's wheel ships libnccl.so.2 only.
 nccl_dir=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nccl.__path__)[0], "lib"))' 2>/dev/null)
+[ -f "$nccl_dir/libnccl.so.2" ] || nccl_dir=$(dirname "$(find / -name libnccl.so.2 -path '*site-packages*' 2>/dev/null | head -1)")
+echo "NCCL from $nccl_dir"
 mkdir -p /tmp/nccl && ln -sf "$nccl_dir/libnccl.so.2" /tmp/nccl/libnccl.so
 export LD_LIBRARY_PATH="/tmp/nccl:${LD_LIBRARY_PATH:-}"
 export NCCL_NVLS_ENABLE=0
