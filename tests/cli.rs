@@ -215,7 +215,7 @@ fn synth_writes_a_dump_that_reads_back() {
 fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
     let tmp = tempfile::tempdir().unwrap();
     let mut args = vec![
-        "bench", "--batch", "2", "--n", "64", "--steps", "1", "--warmup", "0", "--json", "b.json",
+        "bench", "--batch", "2", "--n", "64", "--steps", "1", "--warmup", "1", "--json", "b.json",
     ];
     for set in [
         "model.channels=8",
@@ -233,6 +233,11 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
         "| train (fwd+loss+bwd+adam) |",
         "| infer (B=1) |",
         "| prune (B=2",
+        // each step is reported as it ends, so a long first (compiling) step is not silent
+        "bench: train 1/2 (warm-up):",
+        "bench: train 2/2:",
+        "bench: infer 2/2:",
+        "bench: prune 2/2:",
     ] {
         assert!(text.contains(row), "{row} in\n{text}");
     }

@@ -50,6 +50,42 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Runs `body` on `state` for the warm-up and then the timed steps (told which it is in) and returns
+/// the state and the timed steps' milliseconds. Each step is reported on stderr as it ends: on a
+/// GPU the first steps compile and tune every kernel, which can take minutes, and a silent wait
+/// looks like a hang.
+fn timed<S>(
+    what: &str,
+    args: &BenchArgs,
+    mut state: S,
+    mut body: impl FnMut(S, bool) -> anyhow::Result<S>,
+) -> anyhow::Result<(S, Vec<f64>)> {
+    let mut ms = Vec::with_capacity(args.steps);
+    for step in 0..args.warmup + args.steps {
+        let t0 = Instant::now();
+        let timed = step >= args.warmup;
+        state = body(state, timed)?;
+        let elapsed = t0.elapsed().as_secs_f64() * 1e3;
+        let kind = if timed { "" } else { " (warm-up)" };
+        eprintln!(
+            "bench: {what} {}/{}{kind}: {elapsed:.1} ms",
+            step + 1,
+            args.warmup + args.steps
+        );
+        if timed {
+            ms.push(elapsed);
+        }
+    }
+    Ok((state, ms))
+}
+
+fn read<const D: usize>(t: Tensor<D>) -> anyhow::Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))
+}
+
 fn peak_gib(dev: &Device) -> Option<f64> {
     dev.memory_pool_usage()
         .map(|u| u.bytes_reserved as f64 / (1u64 << 30) as f64)
@@ -101,7 +137,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         ess_start: 0,
         ess_margin: exp.train.ess_margin,
     };
-    let mut model = CorrMoe::new(&exp.model, &dev);
+    let model = CorrMoe::new(&exp.model, &dev);
     let mut optim = AdamConfig::new()
         .with_epsilon(exp.train.adam_eps as f32)
         .init();
@@ -110,44 +146,42 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         p: args.pmix_p,
         alpha: exp.model.pmix.alpha,
     };
-    let mut times = Vec::new();
+    println!(
+        "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps",
+        batch.n,
+        model.parameter_count(),
+        args.steps
+    );
     let mut losses = Vec::new();
     // With --phases every phase ends in a device sync: the split of a step, at some cost to it.
     let mut phases = [Vec::new(), Vec::new(), Vec::new()];
-    let mut mark = |t: &mut Instant, i: usize, step: usize| -> anyhow::Result<()> {
-        if args.phases {
-            plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-            if step >= args.warmup {
-                phases[i].push(t.elapsed().as_secs_f64() * 1e3);
+    let (model, times) = timed("train", args, model, |model, timed| {
+        let mut t = Instant::now();
+        let mut mark = |i: usize| -> anyhow::Result<()> {
+            if args.phases {
+                plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                if timed {
+                    phases[i].push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                t = Instant::now();
             }
-            *t = Instant::now();
-        }
-        Ok(())
-    };
-    for step in 0..args.warmup + args.steps {
-        let t0 = Instant::now();
-        let mut t = t0;
+            Ok(())
+        };
         let (xs, ys, virt) = to(&dev);
         let out = model.forward(xs, Some(ys), &sampler.sample(b, &mut rng));
         let loss = loss_cfg.loss(&out, virt, 1);
-        mark(&mut t, 0, step)?;
+        mark(0)?;
         let grads = GradientsParams::from_grads(loss.total.backward(), &model);
-        mark(&mut t, 1, step)?;
-        model = optim.step(exp.train.lr, model, grads);
-        mark(&mut t, 2, step)?;
-        let value: Vec<f32> = loss
-            .total
-            .inner()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        mark(1)?;
+        let model = optim.step(exp.train.lr, model, grads);
+        mark(2)?;
+        let value = read(loss.total.inner())?;
         plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        if step >= args.warmup {
-            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        if timed {
             losses.push(value[0]);
         }
-    }
+        Ok(model)
+    })?;
     let phase_ms: Vec<f64> = phases
         .into_iter()
         .filter(|p| !p.is_empty())
@@ -161,20 +195,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]),
         &plain,
     );
-    let mut infer = Vec::new();
-    for step in 0..args.warmup + args.steps {
-        let t0 = Instant::now();
+    let (_, infer) = timed("infer", args, (), |(), _| {
         let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
-        let _: Vec<f32> = out
-            .e_hat
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        if step >= args.warmup {
-            infer.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-    }
+        read(out.e_hat).map(drop)
+    })?;
     let infer_ms = median(infer);
 
     // `prune` as users run it: one pass over the B pairs, then each pair's direct pose
@@ -189,23 +213,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             xs: xs.to_vec(),
         })
         .collect();
-    let mut pruning = Vec::new();
-    for step in 0..args.warmup + args.steps {
-        let t0 = Instant::now();
-        crate::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain)?;
-        if step >= args.warmup {
-            pruning.push(t0.elapsed().as_secs_f64() * 1e3);
-        }
-    }
+    let (_, pruning) = timed("prune", args, (), |(), _| {
+        crate::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain).map(drop)
+    })?;
     let prune_ms = median(pruning);
     let prune_pairs_s = b as f64 * 1e3 / prune_ms;
     let peak = |p: Option<f64>| p.map(|g| format!("{g:.2}")).unwrap_or_else(|| "n/a".into());
-    println!(
-        "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps",
-        batch.n,
-        model.parameter_count(),
-        args.steps
-    );
     println!("| mode | ms/step | it/s | peak GiB (reserved) |");
     println!("|---|---|---|---|");
     println!(

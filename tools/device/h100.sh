@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: opt dense base phases torch nccl
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base phases torch nccl
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -32,8 +32,14 @@ SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.trai
 for stage in "$@"; do
   echo "=== $stage"
   case $stage in
+    smoke)
+      # A small model and batch: does the CUDA path run at all, and how long do first steps take
+      # (kernel compilation and autotuning happen there; the bench reports every step).
+      timeout 120 $BIN bench --device cuda --batch 2 --n 500 --steps 2 --warmup 2 \
+        --set model.clusters=50 2>&1 | tee "$OUT/smoke.txt" ;;
     opt)
-      timeout 150 $BIN bench --device cuda --batch 32 --n 2000 --steps 20 --warmup 3 \
+      # The first steps compile and tune every kernel: in one session 150 s did not reach the table.
+      timeout 400 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
     dense)
       # The same steps with every expert run on every token (model.dispatch = "dense").
