@@ -189,15 +189,22 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
         }
     }
     if let Some(first) = failed {
-        // Peers of a dead worker fail within moments (their sockets close); whichever exit was
-        // polled first, the cause is a worker killed by a signal if there is one.
-        std::thread::sleep(Duration::from_millis(200));
+        // Peers of a dead worker fail within moments (their sockets close), and the dead one may
+        // be reaped after them (a killed process with a large heap takes a while to go): whichever
+        // exit was polled first, the cause is a worker killed by a signal if one shows up soon.
         let mut dead = vec![first];
-        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
-            if let Ok(Some(status)) = w.child.try_wait() {
-                w.status = Some(status);
-                if !status.success() {
-                    dead.push((w.rank.rank, status));
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while !dead.iter().any(|(_, s)| s.signal().is_some())
+            && workers.iter().any(|w| w.status.is_none())
+            && Instant::now() < deadline
+        {
+            std::thread::sleep(Duration::from_millis(25));
+            for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+                if let Ok(Some(status)) = w.child.try_wait() {
+                    w.status = Some(status);
+                    if !status.success() {
+                        dead.push((w.rank.rank, status));
+                    }
                 }
             }
         }
@@ -468,6 +475,21 @@ mod tests {
         let text = read(&log);
         assert!(
             text.contains("[launcher] rank 2 exited with status 3; no restarts left (0 allowed)"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_killed_worker_reaped_after_its_failing_peer_is_named_the_cause() {
+        let log = log_path("cause");
+        // Rank 0 fails at once, as a peer whose socket closed does; rank 1, the real casualty,
+        // is only seen dead half a second later.
+        let spec = sh(r#"if [ "$RANK" = 0 ]; then exit 1; fi; sleep 0.5; kill -9 $$"#);
+        let status = supervise(&spec, &plan(2), 0, &log).unwrap();
+        assert_eq!(status.signal(), Some(libc::SIGKILL));
+        let text = read(&log);
+        assert!(
+            text.contains("[launcher] rank 1 was killed by signal 9 (SIGKILL) (rank 0 exited with status 1); stopping the others"),
             "{text}"
         );
     }

@@ -24,6 +24,13 @@ BIN=/tmp/corrmoe-launch BASE=/tmp/corrmoe-base
 [ -f .device/bin/base.xz ] && { [ -x $BASE ] || xz -dc .device/bin/base.xz > $BASE && chmod +x $BASE; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
+# cubecl keeps compiled kernels (PTX; switched on here by cubecl.toml) and autotune results under
+# target/environment. It is saved to $OUT after every stage; carried back as .device/cubecl-env.tar,
+# it spares the next machine the first steps' compilation and tuning.
+printf '[compilation]\ncache = true\n' > cubecl.toml
+[ -f .device/cubecl-env.tar ] && mkdir -p target && tar -xf .device/cubecl-env.tar -C target
+save_cache() { [ -d target/environment ] && tar -cf "$OUT/cubecl-env.tar" -C target environment; }
+
 # The paper's model on synthetic data (B = 32, N = 2000), for the training runs.
 SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.train_pairs=256
      --set data.synthetic.val_pairs=8 --set train.iterations=30 --set train.log_every=10
@@ -64,4 +71,5 @@ for stage in "$@"; do
         --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
+  save_cache
 done
