@@ -42,8 +42,12 @@ for stage in "$@"; do
     smoke)
       # A small model and batch: does the CUDA path run at all, and how long do first steps take
       # (kernel compilation and autotuning happen there; the bench reports every step).
-      timeout 120 $BIN bench --device cuda --batch 2 --n 500 --steps 2 --warmup 2 \
-        --set model.clusters=50 2>&1 | tee "$OUT/smoke.txt" ;;
+      # Both dispatches: sparse gives the experts data-dependent shapes every step, so steps that
+      # stay slow under sparse only would point at per-shape compilation or tuning.
+      for d in sparse dense; do
+        timeout 100 $BIN bench --device cuda --batch 2 --n 500 --steps 4 --warmup 2 \
+          --set model.clusters=50 --set "model.dispatch=\"$d\"" 2>&1 | tee "$OUT/smoke_$d.txt"
+      done ;;
     opt)
       # The first steps compile and tune every kernel: in one session 150 s did not reach the table.
       timeout 400 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
