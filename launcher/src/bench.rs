@@ -12,7 +12,7 @@ use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
 use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
 use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
-use corrmoe_train::device::device;
+use corrmoe_train::device::{device, to_host};
 use corrmoe_train::loss::LossConfig;
 use rand::SeedableRng;
 
@@ -52,8 +52,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs `body` on `state` for the warm-up and then the timed steps (told which it is in) and returns
 /// the state and the timed steps' milliseconds. Each step is reported on stderr as it ends: on a
-/// GPU the first steps compile and tune every kernel, which can take minutes, and a silent wait
-/// looks like a hang.
+/// GPU the first steps compile and tune every kernel, which takes long, and a silent wait looks
+/// like a hang.
 fn timed<S>(
     what: &str,
     args: &BenchArgs,
@@ -77,13 +77,6 @@ fn timed<S>(
         }
     }
     Ok((state, ms))
-}
-
-fn read<const D: usize>(t: Tensor<D>) -> anyhow::Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec()
-        .map_err(|e| anyhow::anyhow!("{e:?}"))
 }
 
 fn peak_gib(dev: &Device) -> Option<f64> {
@@ -175,7 +168,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         mark(1)?;
         let model = optim.step(exp.train.lr, model, grads);
         mark(2)?;
-        let value = read(loss.total.inner())?;
+        let value = to_host(loss.total.inner())?;
         plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         if timed {
             losses.push(value[0]);
@@ -197,7 +190,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     );
     let (_, infer) = timed("infer", args, (), |(), _| {
         let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
-        read(out.e_hat).map(drop)
+        to_host(out.e_hat).map(drop)
     })?;
     let infer_ms = median(infer);
 

@@ -1,6 +1,6 @@
 //! From the configuration's device string to a burn device.
 
-use burn::prelude::Device;
+use burn::prelude::{Device, Tensor};
 use corrmoe_config::DeviceSpec;
 
 /// `cpu` is burn's flex backend; `cuda:i` needs a build with the `cuda` feature.
@@ -15,4 +15,12 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
              rebuild with `--features cuda` or pass `--device cpu`"
         ),
     }
+}
+
+/// A float tensor's values on the host, as f32: one read-back from the device.
+pub fn to_host<const D: usize>(t: Tensor<D>) -> anyhow::Result<Vec<f32>> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec()
+        .map_err(|e| anyhow::anyhow!("reading values back from the device: {e:?}"))
 }

@@ -11,6 +11,7 @@ use corrmoe_model::CorrMoe;
 use sha2::{Digest, Sha256};
 
 use crate::checkpoint;
+use crate::device::to_host;
 use crate::trainer::{TrainerState, load_model};
 
 /// Every parameter and running statistic: module path, shape and f32 values, in module order.
@@ -24,12 +25,7 @@ pub fn param_values<M: Module>(model: &M) -> Vec<(String, Vec<usize>, Vec<f32>)>
             self.1.pop();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let values: Vec<f32> = param
-                .val()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .expect("f32");
+            let values = to_host(param.val()).expect("parameter values");
             self.0
                 .push((self.1.join("."), param.shape().to_vec(), values));
         }

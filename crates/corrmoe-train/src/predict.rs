@@ -7,14 +7,8 @@ use corrmoe_data::Batch;
 use corrmoe_model::eight_point::solver_weights;
 use corrmoe_model::{CorrMoe, PmixNoise};
 
+use crate::device::to_host;
 use crate::eval::Prediction;
-
-fn host(t: Tensor<2>) -> anyhow::Result<Vec<f32>> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec()
-        .map_err(|e| anyhow::anyhow!("reading a result back from the device: {e:?}"))
-}
 
 fn host_int(t: Tensor<2, Int>) -> anyhow::Result<Vec<i64>> {
     t.into_data()
@@ -44,10 +38,10 @@ pub fn predict_pairs(
     let xs = Tensor::<3>::from_data(TensorData::new(xs, [b, n, 4]), device);
     let out = model.forward(xs, None, &PmixNoise::off());
     let [idx1, idx2] = out.kept;
-    let solver = host(solver_weights(out.w2))?;
+    let solver = to_host(solver_weights(out.w2))?;
     let kept = host_int(idx1.gather(1, idx2))?;
-    let e = host(out.e_hat)?;
-    let y = host(out.y_hat)?;
+    let e = to_host(out.e_hat)?;
+    let y = to_host(out.y_hat)?;
     let n2 = kept.len() / b;
     Ok((0..b)
         .map(|i| {

@@ -22,7 +22,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Checkpoints};
-use crate::device::device;
+use crate::device::{device, to_host};
 use crate::eval::{Evaluation, evaluate};
 use crate::grads::{Buckets, squared_norm};
 use crate::inspect::param_digest;
@@ -287,7 +287,7 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         let shared = buckets.pop().expect("loss and stop flag");
         let checks = Tensor::cat(vec![shared, squared_norm(&buckets).expect("gradients")], 0);
         let [loss_value, stop_flag, grad_sq]: [f32; 3] =
-            scalars(checks).try_into().expect("three scalars");
+            to_host(checks)?.try_into().expect("three scalars");
         let stop_all = stop_flag > 0.0;
         state.iteration += 1;
         let lr = learning_rate(t, state.iteration - 1);
@@ -426,7 +426,7 @@ fn log_step(
         .collect();
     terms.push(loss.essential.clone().inner());
     terms.push(loss.total.clone().inner());
-    let values = scalars(Tensor::cat(terms, 0));
+    let values = to_host(Tensor::cat(terms, 0))?;
     for (i, v) in values[..5].iter().enumerate() {
         tb.scalar(&format!("loss/classification_{i}"), step, f64::from(*v));
     }
@@ -518,13 +518,6 @@ fn log_validation(
         o.map[2],
         o.f1.unwrap_or(f64::NAN)
     ))
-}
-
-fn scalars<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec()
-        .expect("f32 values")
 }
 
 /// `dist.check_params_every`: every rank compares the digest of its parameters with rank 0's.
