@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base phases torch nccl
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base phases torch nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -73,6 +73,12 @@ for stage in "$@"; do
         2>&1 | grep -E "iter|error|finished" | tee "$OUT/solo.txt"
       timeout 75 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
         --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
+    nccl-test)
+      # corrmoe-dist's NCCL tests (all-reduce values checked against the host mean; 25 MiB timed),
+      # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried
+      # xz-compressed as .device/bin/nccl-test.xz.
+      xz -dc .device/bin/nccl-test.xz > /tmp/nccl-test && chmod +x /tmp/nccl-test &&
+        timeout 120 /tmp/nccl-test --ignored nccl --nocapture --test-threads 1 2>&1 | tee "$OUT/nccl_test.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
   save_cache
