@@ -27,7 +27,20 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 # cubecl keeps compiled kernels (PTX; switched on here by cubecl.toml) and autotune results under
 # target/environment. It is saved to $OUT after every stage; carried back as .device/cubecl-env.tar,
 # it spares the next machine the first steps' compilation and tuning.
-printf '[compilation]\ncache = true\n' > cubecl.toml
+# Every compilation and tuning decision is logged (one line each) to $OUT/cubecl.log, so the notes
+# can say where first steps spend their time.
+cat > cubecl.toml <<EOF
+[compilation]
+cache = true
+[compilation.logger]
+level = "basic"
+file = "$OUT/cubecl.log"
+append = true
+[autotune.logger]
+level = "minimal"
+file = "$OUT/cubecl.log"
+append = true
+EOF
 [ -f .device/cubecl-env.tar ] && mkdir -p target && tar -xf .device/cubecl-env.tar -C target
 save_cache() { [ -d target/environment ] && tar -cf "$OUT/cubecl-env.tar" -C target environment; }
 
