@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base phases torch nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base profile phases torch nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -28,9 +28,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 # target/environment. It is saved to $OUT after every stage; carried back as .device/cubecl-env.tar,
 # it spares the next machine the first steps' compilation and tuning.
 # Every compilation and tuning decision is logged (one line each) to $OUT/cubecl.log, so the notes
-# can say where first steps spend their time.
-cat > cubecl.toml <<EOF
-[compilation]
+# can say where first steps spend their time; `cubecl_toml EXTRA` appends sections (the profile).
+cubecl_toml() {
+  printf '[compilation]\ncache = true\n[compilation.logger]\nlevel = "basic"\nfile = "%s"\nappend = true\n' "$OUT/cubecl.log" > cubecl.toml
+  printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s"\nappend = true\n%s' "$OUT/cubecl.log" "${1:-}" >> cubecl.toml
+}
+cubecl_toml[compilation]
 cache = true
 [compilation.logger]
 level = "basic"
@@ -73,6 +76,12 @@ for stage in "$@"; do
       # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
       timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
+    profile)
+      # Every kernel timed (cubecl's profiler syncs after each), summed by name over 3 steps.
+      cubecl_toml "$(printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' "$OUT/profile.log")"
+      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 2 --warmup 1 >/dev/null 2>&1
+      cubecl_toml
+      python3 tools/device/profile_summary.py "$OUT/profile.log" | tee "$OUT/profile.txt" ;;
     phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
