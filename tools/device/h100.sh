@@ -60,7 +60,7 @@ for stage in "$@"; do
       # (kernel compilation and autotuning happen there; the bench reports every step).
       # Both dispatches: sparse gives the experts data-dependent shapes every step, so steps that
       # stay slow under sparse only would point at per-shape compilation or tuning.
-      for d in sparse dense; do
+      for d in ${SMOKE_DISPATCH:-sparse dense}; do
         timeout 100 $BIN bench --device cuda --batch 2 --n 500 --steps 4 --warmup 2 \
           --set model.clusters=50 --set "model.dispatch=\"$d\"" 2>&1 | tee "$OUT/smoke_$d.txt"
       done ;;
@@ -100,7 +100,7 @@ for stage in "$@"; do
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried
       # xz-compressed as .device/bin/nccl-test.xz.
       xz -dc .device/bin/nccl-test.xz > /tmp/nccl-test && chmod +x /tmp/nccl-test &&
-        timeout 120 /tmp/nccl-test --ignored nccl --nocapture --test-threads 1 2>&1 | tee "$OUT/nccl_test.txt" ;;
+        timeout 90 /tmp/nccl-test --ignored nccl --nocapture --test-threads 1 2>&1 | tee "$OUT/nccl_test.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
   save_cache
