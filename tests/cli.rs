@@ -252,3 +252,29 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
     ));
     assert!(bad.contains("model.dispatch"), "{bad}");
 }
+
+#[test]
+fn check_compares_outputs_loss_and_gradients_with_the_cpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut args = vec!["check", "--device", "cpu", "--batch", "2", "--n", "64"];
+    for set in [
+        "model.channels=8",
+        "model.clusters=4",
+        "model.width=16",
+        "model.stack_depth=1",
+        "model.heads=2",
+        "model.stem_resblocks=1",
+    ] {
+        args.extend(["--set", set]);
+    }
+    let text = ok(&launch(&args, tmp.path()));
+    for row in [
+        "| kNN graph of the input (k=9), indices differing | 0.00e0 | ok |",
+        "| stage 1 logits w0 | 0.00e0 | ok |",
+        "| E-hat (1 - |cos|, worst pair) | 0.00e0 | ok |",
+        "| gradient of every parameter | 0.00e0 | ok |",
+        "check passed",
+    ] {
+        assert!(text.contains(row), "{row} in\n{text}");
+    }
+}

@@ -1,7 +1,7 @@
 //! `corrmoe-launch bench`: the training step (forward + losses + backward + Adam) and inference
 //! timed on one device, printed as a table (and JSON). Not a test: numbers depend on the machine.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -10,7 +10,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
-use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_data::{Batch, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
 use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
 use corrmoe_train::device::{device, to_host};
 use corrmoe_train::loss::LossConfig;
@@ -84,19 +84,19 @@ fn peak_gib(dev: &Device) -> Option<f64> {
         .map(|u| u.bytes_reserved as f64 / (1u64 << 30) as f64)
 }
 
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    let exp = match &args.experiment {
-        Some(p) => Experiment::load(p, &args.set)?,
-        // the paper's defaults, with the environment's and `--set` overrides
+/// The experiment a bench or check runs: `path`, or the paper's defaults at `N = n`, with the
+/// environment's and `--set` overrides.
+pub fn experiment(path: Option<&Path>, set: &[String], n: usize) -> anyhow::Result<Experiment> {
+    Ok(match path {
+        Some(p) => Experiment::load(p, set)?,
         None => corrmoe_config::Loader::from_process_env()
-            .set(&args.set)
-            .load_str("<bench defaults>", &format!("[data]\nn = {}\n", args.n))?,
-    };
-    let spec: DeviceSpec = args.device.parse()?;
-    let plain = device(&spec)?;
-    plain.seed(exp.train.seed);
-    let dev = plain.clone().autodiff();
-    let (b, n) = (args.batch, args.n);
+            .set(set)
+            .load_str("<bench defaults>", &format!("[data]\nn = {n}\n"))?,
+    })
+}
+
+/// One synthetic batch of `b` pairs of `n` correspondences (90% outliers), the same every call.
+pub fn synthetic_batch(b: usize, n: usize) -> anyhow::Result<Batch> {
     let params = SyntheticParams {
         pairs: b.max(2),
         n,
@@ -111,19 +111,34 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         prefetch: 1,
         ..LoaderConfig::default()
     };
-    let batch = Loader::new(source, cfg, LoaderState::default())?
+    Ok(Loader::new(source, cfg, LoaderState::default())?
         .next()
-        .context("no batch")??;
-    let to = |d: &Device| {
-        (
-            Tensor::<3>::from_data(TensorData::new(batch.xs.clone(), [b, batch.n, 4]), d),
-            Tensor::<2>::from_data(TensorData::new(batch.ys.clone(), [b, batch.n]), d),
-            Tensor::<3>::from_data(
-                TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
-                d,
-            ),
-        )
-    };
+        .context("no batch")??)
+}
+
+/// A batch's inputs on `device`: correspondences `[B, N, 4]`, GT distances `[B, N]` and virtual
+/// correspondences `[B, V, 4]`.
+pub fn batch_tensors(batch: &Batch, device: &Device) -> (Tensor<3>, Tensor<2>, Tensor<3>) {
+    let (b, n) = (batch.xs.len() / (4 * batch.n), batch.n);
+    (
+        Tensor::from_data(TensorData::new(batch.xs.clone(), [b, n, 4]), device),
+        Tensor::from_data(TensorData::new(batch.ys.clone(), [b, n]), device),
+        Tensor::from_data(
+            TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
+            device,
+        ),
+    )
+}
+
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let exp = experiment(args.experiment.as_deref(), &args.set, args.n)?;
+    let spec: DeviceSpec = args.device.parse()?;
+    let plain = device(&spec)?;
+    plain.seed(exp.train.seed);
+    let dev = plain.clone().autodiff();
+    let b = args.batch;
+    let batch = synthetic_batch(b, args.n)?;
+    let to = |d: &Device| batch_tensors(&batch, d);
     let loss_cfg = LossConfig {
         label_threshold: exp.train.label_threshold,
         ess_weight: exp.train.ess_weight,

@@ -2,6 +2,7 @@
 //! make synthetic data, benchmark.
 
 mod bench;
+mod check;
 mod commands;
 mod export;
 mod launch;
@@ -77,6 +78,9 @@ enum Command {
     Synth(commands::SynthArgs),
     /// Time forward + losses + backward + Adam (and inference) on one device; prints a table.
     Bench(bench::BenchArgs),
+    /// Compare the network's outputs, loss and gradients on a device with the CPU's (same weights
+    /// and batch); fails past a tolerance. Run it once on a new GPU, driver or burn version.
+    Check(check::CheckArgs),
     /// Prune correspondences with a trained model: inlier mask, weights, E-hat and pose per pair.
     Prune(prune::PruneArgs),
     /// Write a trained model's weights as a self-contained safetensors file.
@@ -107,6 +111,7 @@ fn main() -> ExitCode {
         Some(Command::Eval(args)) => commands::eval(&args),
         Some(Command::Synth(args)) => commands::synth(&args),
         Some(Command::Bench(args)) => bench::run(&args),
+        Some(Command::Check(args)) => check::run(&args),
         Some(Command::Prune(args)) => prune::run(&args),
         Some(Command::Export(args)) => export::run(&args),
         Some(Command::Summary { sweep_dir }) => summary::run(&sweep_dir),

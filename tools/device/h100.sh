@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: smoke opt dense base profile phases torch nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt dense base profile phases torch nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -55,6 +55,9 @@ SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.trai
 for stage in "$@"; do
   echo "=== $stage"
   case $stage in
+    check)
+      # The network's outputs, loss and gradients on the GPU against the CPU (same weights, batch).
+      timeout ${CHECK_LIMIT:-200} $BIN check --device cuda --set model.clusters=50 2>&1 | tee "$OUT/check.txt" ;;
     smoke)
       # A small model and batch: does the CUDA path run at all, and how long do first steps take
       # (kernel compilation and autotuning happen there; the bench reports every step).
@@ -66,7 +69,7 @@ for stage in "$@"; do
       done ;;
     opt)
       # The first steps compile and tune every kernel: in one session 150 s did not reach the table.
-      timeout 400 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
+      timeout ${OPT_LIMIT:-400} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
     dense)
       # The same steps with every expert run on every token (model.dispatch = "dense").
@@ -100,7 +103,7 @@ for stage in "$@"; do
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried
       # xz-compressed as .device/bin/nccl-test.xz.
       xz -dc .device/bin/nccl-test.xz > /tmp/nccl-test && chmod +x /tmp/nccl-test &&
-        timeout 90 /tmp/nccl-test --ignored nccl --nocapture --test-threads 1 2>&1 | tee "$OUT/nccl_test.txt" ;;
+        timeout ${NCCL_TEST_LIMIT:-90} /tmp/nccl-test --ignored nccl --nocapture --test-threads 1 2>&1 | tee "$OUT/nccl_test.txt" ;;
     *) echo "unknown stage $stage" ;;
   esac
   save_cache

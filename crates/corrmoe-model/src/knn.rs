@@ -6,9 +6,13 @@ use burn::prelude::*;
 /// Euclidean distance, nearest first (the point itself is normally slot 0). No gradient.
 pub fn knn_indices(x: Tensor<3>, k: usize) -> Tensor<3, Int> {
     let x = x.detach();
+    let [b, n, _] = x.dims();
     let inner = x.clone().matmul(x.clone().swap_dims(1, 2)); // [B,N,N]
     let sq = (x.clone() * x).sum_dim(2); // [B,N,1]
-    let neg_dist = inner * 2.0 - sq.clone() - sq.swap_dims(1, 2);
+    // `reshape`, not `swap_dims`: burn-cubecl's fusion (0.22.1) computes `a - s - s.swap_dims(1, 2)`
+    // wrongly when `s` enters one fused kernel both plain and transposed (the GPU's kNN graphs
+    // were wrong; `corrmoe-launch check --device cuda` compares with the CPU).
+    let neg_dist = inner * 2.0 - sq.clone() - sq.reshape([b, 1, n]);
     neg_dist.topk_with_indices(k, 2).1
 }
 

@@ -1,0 +1,245 @@
+//! `corrmoe-launch check --device cuda`: the network's forward pass, losses and gradients on a
+//! device against the CPU, with the same weights and batch. burn's GPU path generates and fuses its
+//! own kernels, and a wrong one trains a wrong model without any error: burn-cubecl 0.22.1's
+//! fusion computed the kNN graph wrongly (see `corrmoe_model::knn`). One row per quantity; the run
+//! fails when one is past the tolerance.
+//!
+//! Quantities downstream of a data-dependent choice (the points stage 1 keeps, the experts the
+//! router picks) are compared only where both devices made the same choice: a near-tie decided
+//! the other way by rounding is not a wrong kernel.
+
+use std::path::PathBuf;
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use clap::Args;
+use corrmoe_config::DeviceSpec;
+use corrmoe_model::knn::knn_indices;
+use corrmoe_model::{CorrMoe, Output, PmixNoise};
+use corrmoe_train::device::{device, to_host};
+use corrmoe_train::grads::Buckets;
+use corrmoe_train::loss::LossConfig;
+
+use crate::bench::{batch_tensors, experiment, synthetic_batch};
+
+#[derive(Args)]
+pub struct CheckArgs {
+    /// Experiment whose model and loss settings to use (default: the paper's configuration).
+    #[arg(long)]
+    pub experiment: Option<PathBuf>,
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// The device compared with the CPU.
+    #[arg(long, default_value = "cuda")]
+    pub device: String,
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 500)]
+    pub n: usize,
+    /// Largest accepted relative L2 error (and fraction of differing indices).
+    #[arg(long, default_value_t = 1e-3)]
+    pub tolerance: f64,
+}
+
+/// Relative L2 distance of `b` from `a`.
+pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
+    let den: f64 = a.iter().map(|x| (*x as f64).powi(2)).sum();
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+/// Fraction of positions where two index lists differ.
+pub fn differing(a: &[i64], b: &[i64]) -> f64 {
+    let n = a.iter().zip(b).filter(|(x, y)| x != y).count();
+    n as f64 / a.len().max(1) as f64
+}
+
+fn ints<const D: usize>(t: Tensor<D, Int>) -> anyhow::Result<Vec<i64>> {
+    t.into_data()
+        .convert::<i64>()
+        .try_into_vec()
+        .map_err(|e| anyhow::anyhow!("reading indices back from the device: {e:?}"))
+}
+
+/// The rows of the report and the verdict.
+struct Report {
+    tolerance: f64,
+    failed: Vec<String>,
+}
+
+impl Report {
+    /// A compared quantity: `error` against the tolerance.
+    fn row(&mut self, what: &str, error: f64) {
+        let ok = error <= self.tolerance;
+        println!(
+            "| {what} | {error:.2e} | {} |",
+            if ok { "ok" } else { "FAIL" }
+        );
+        if !ok {
+            self.failed.push(what.to_string());
+        }
+    }
+
+    /// A quantity that is compared only if both devices made the same choice `agree`.
+    fn row_if(&mut self, what: &str, agree: bool, error: impl FnOnce() -> anyhow::Result<f64>) {
+        if agree {
+            match error() {
+                Ok(e) => self.row(what, e),
+                Err(e) => self.row(&format!("{what}: {e}"), f64::INFINITY),
+            }
+        } else {
+            println!("| {what} | | not compared (a near-tie went the other way) |");
+        }
+    }
+}
+
+/// One eval pass's outputs on the CPU and on the device, compared.
+fn compare_outputs(report: &mut Report, cpu: Output, dev: Output) -> anyhow::Result<()> {
+    let mut logits = cpu.logits.into_iter().zip(dev.logits);
+    for what in ["stage 1 logits w0", "stage 1 logits w1"] {
+        let (a, b) = logits.next().expect("five logit vectors");
+        report.row(what, rel_l2(&to_host(a)?, &to_host(b)?));
+    }
+    let routing: Vec<f64> = cpu
+        .routing
+        .into_iter()
+        .zip(dev.routing)
+        .map(|(a, b)| Ok(differing(&ints(a)?, &ints(b)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let routing_differs = routing.iter().sum::<f64>() / routing.len().max(1) as f64;
+    println!("| experts routed differently (fraction, both stages) | {routing_differs:.2e} | |");
+    let [k1, k2] = cpu.kept;
+    let [d1, d2] = dev.kept;
+    let kept1 = differing(&ints(k1)?, &ints(d1)?);
+    let kept2 = differing(&ints(k2)?, &ints(d2)?);
+    println!("| points kept differently (stage 1, stage 2) | {kept1:.2e}, {kept2:.2e} | |");
+    let mut rest = logits;
+    for what in ["stage 2 logits w0", "stage 2 logits w1"] {
+        let (a, b) = rest.next().expect("five logit vectors");
+        report.row_if(what, kept1 == 0.0, || {
+            Ok(rel_l2(&to_host(a)?, &to_host(b)?))
+        });
+    }
+    let (a, b) = rest.next().expect("five logit vectors");
+    let same_sets = kept1 == 0.0 && kept2 == 0.0;
+    report.row_if("solver-head logits", same_sets, || {
+        Ok(rel_l2(&to_host(a)?, &to_host(b)?))
+    });
+    report.row_if("E-hat (1 - |cos|, worst pair)", same_sets, || {
+        let (a, b) = (to_host(cpu.e_hat)?, to_host(dev.e_hat)?);
+        Ok(a.chunks(9)
+            .zip(b.chunks(9))
+            .map(|(x, y)| {
+                let dot: f64 = x.iter().zip(y).map(|(p, q)| *p as f64 * *q as f64).sum();
+                1.0 - dot.abs()
+            })
+            .fold(0.0, f64::max))
+    });
+    Ok(())
+}
+
+pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
+    let exp = experiment(args.experiment.as_deref(), &args.set, args.n)?;
+    let spec: DeviceSpec = args.device.parse()?;
+    let target = device(&spec)?;
+    let cpu = Device::flex();
+    cpu.seed(exp.train.seed);
+    let batch = synthetic_batch(args.batch, args.n)?;
+    println!(
+        "corrmoe check: {spec} against the CPU, B={}, N={}, tolerance {:.1e}",
+        args.batch, batch.n, args.tolerance
+    );
+    println!("| quantity | error | verdict |");
+    println!("|---|---|---|");
+    let mut report = Report {
+        tolerance: args.tolerance,
+        failed: Vec::new(),
+    };
+
+    let (xs_c, ys_c, virt_c) = batch_tensors(&batch, &cpu.clone().autodiff());
+    let (xs_d, ys_d, virt_d) = batch_tensors(&batch, &target.clone().autodiff());
+    let k = exp.model.k[0];
+    let graph = |xs: &Tensor<3>| ints(knn_indices(xs.clone().detach(), k));
+    report.row(
+        &format!("kNN graph of the input (k={k}), indices differing"),
+        differing(&graph(&xs_c)?, &graph(&xs_d)?),
+    );
+
+    let model_c = CorrMoe::new(&exp.model, &cpu.clone().autodiff());
+    let model_d = model_c.clone().fork(&target.clone().autodiff());
+    let off = PmixNoise::off();
+    let inner = |t: &Tensor<3>| t.clone().inner();
+    compare_outputs(
+        &mut report,
+        model_c.valid().forward(inner(&xs_c), None, &off),
+        model_d.valid().forward(inner(&xs_d), None, &off),
+    )?;
+
+    // One training step's loss and gradients (PMix off: its draws are random).
+    let loss_cfg = LossConfig {
+        label_threshold: exp.train.label_threshold,
+        ess_weight: exp.train.ess_weight,
+        ess_start: 0,
+        ess_margin: exp.train.ess_margin,
+    };
+    let step = |model: &CorrMoe, xs, ys, virt| -> anyhow::Result<(f32, Vec<f32>, Vec<i64>)> {
+        let out = model.forward(xs, Some(ys), &off);
+        let routing = out.routing.iter().map(|r| r.clone().flatten::<1>(0, 2));
+        let routing = ints(Tensor::cat(routing.collect(), 0))?;
+        let loss = loss_cfg.loss(&out, virt, 1);
+        let value = to_host(loss.total.clone().inner())?[0];
+        let mut grads = GradientsParams::from_grads(loss.total.backward(), model);
+        let (_, buckets) = Buckets::flatten(model, &mut grads, usize::MAX);
+        Ok((value, to_host(Tensor::cat(buckets, 0))?, routing))
+    };
+    let (loss_c, grad_c, route_c) = step(&model_c, xs_c, ys_c, virt_c)?;
+    let (loss_d, grad_d, route_d) = step(&model_d, xs_d, ys_d, virt_d)?;
+    let same_routes = differing(&route_c, &route_d) == 0.0;
+    report.row_if("training loss", same_routes, || {
+        Ok(((loss_c - loss_d) / loss_c).abs() as f64)
+    });
+    report.row_if("gradient of every parameter", same_routes, || {
+        Ok(rel_l2(&grad_c, &grad_d))
+    });
+
+    if report.failed.is_empty() {
+        println!("check passed: {spec} agrees with the CPU");
+        Ok(())
+    } else {
+        anyhow::bail!(
+            "{spec} disagrees with the CPU beyond {:.1e} in: {}",
+            args.tolerance,
+            report.failed.join("; ")
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_measure_what_they_say() {
+        assert_eq!(rel_l2(&[3.0, 4.0], &[3.0, 4.0]), 0.0);
+        assert!((rel_l2(&[3.0, 4.0], &[3.0, 4.5]) - 0.1).abs() < 1e-12);
+        assert_eq!(differing(&[1, 2, 3, 4], &[1, 2, 4, 3]), 0.5);
+    }
+
+    #[test]
+    fn a_quantity_past_the_tolerance_fails_the_report() {
+        let mut report = Report {
+            tolerance: 1e-3,
+            failed: Vec::new(),
+        };
+        report.row("close", 1e-4);
+        report.row_if("undecided", false, || unreachable!());
+        assert!(report.failed.is_empty());
+        report.row("far", 1e-2);
+        assert_eq!(report.failed, ["far"]);
+    }
+}
