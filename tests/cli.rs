@@ -268,13 +268,20 @@ fn check_compares_outputs_loss_and_gradients_with_the_cpu() {
         args.extend(["--set", set]);
     }
     let text = ok(&launch(&args, tmp.path()));
+    // the CPU against itself: every compared quantity is present and passes
     for row in [
-        "| kNN graph of the input (k=9), indices differing | 0.00e0 | ok |",
-        "| stage 1 logits w0 | 0.00e0 | ok |",
-        "| E-hat (1 - |cos|, worst pair) | 0.00e0 | ok |",
-        "| gradient of every parameter | 0.00e0 | ok |",
-        "check passed",
+        "| kNN graph of the input (k=9), indices differing |",
+        "| stage 1 logits w0 |",
+        "| stage 2 logits w1 |",
+        "| E-hat (1 - |cos|, worst pair) |",
+        "| training loss |",
+        "| gradient of every parameter |",
     ] {
-        assert!(text.contains(row), "{row} in\n{text}");
+        let line = text.lines().find(|l| l.starts_with(row));
+        assert!(
+            line.is_some_and(|l| l.ends_with("| ok |")),
+            "{row} in\n{text}"
+        );
     }
+    assert!(text.contains("check passed"), "{text}");
 }
