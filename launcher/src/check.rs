@@ -37,8 +37,10 @@ pub struct CheckArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 500)]
     pub n: usize,
-    /// Largest accepted relative L2 error (and fraction of differing indices).
-    #[arg(long, default_value_t = 1e-3)]
+    /// Largest accepted relative L2 error (and fraction of differing indices). f32 rounding
+    /// leaves about 1e-5 in the outputs and 2e-3 in single gradients (measured on lavapipe); the
+    /// kernel bugs this found were off by 0.6 and 10^4.
+    #[arg(long, default_value_t = 1e-2)]
     pub tolerance: f64,
 }
 

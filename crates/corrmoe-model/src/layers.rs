@@ -53,30 +53,70 @@ impl BatchNorm {
         let c = dims[D - 1];
         let rows = x.shape().num_elements() / c;
         let flat: Tensor<2> = x.reshape([rows, c]);
-        let device = flat.device();
-        let (mean, var) = if device.is_autodiff() && self.batch_stats.is_enabled() {
-            let (var, mean) = flat.clone().var_mean_bias(0);
-            let unbiased = var.clone().detach() * (rows as f64 / (rows.max(2) - 1) as f64);
-            let m = self.momentum;
-            let rm = self.running_mean.value_sync().to_device(&device);
-            let rv = self.running_var.value_sync().to_device(&device);
-            self.running_mean
-                .update((rm * (1.0 - m) + mean.clone().detach().squeeze_dim(0) * m).detach());
-            self.running_var
-                .update((rv * (1.0 - m) + unbiased.squeeze_dim(0) * m).detach());
-            (mean, var)
-        } else {
-            let mean = self
-                .running_mean
-                .value()
-                .to_device(&device)
-                .unsqueeze_dim(0);
-            let var = self.running_var.value().to_device(&device).unsqueeze_dim(0);
-            (mean, var)
+        let (mean, var) = match self.uses_batch_stats(&flat) {
+            true => {
+                let (var, mean) = flat.clone().var_mean_bias(0);
+                self.track(
+                    mean.clone().squeeze_dim(0),
+                    var.clone().squeeze_dim(0),
+                    rows,
+                );
+                (mean, var)
+            }
+            false => {
+                let (mean, var) = self.running(&flat.device());
+                (mean.unsqueeze_dim(0), var.unsqueeze_dim(0))
+            }
         };
         let y = (flat - mean) / (var + self.eps).sqrt() * self.gamma.val().unsqueeze_dim(0)
             + self.beta.val().unsqueeze_dim(0);
         y.reshape(dims)
+    }
+
+    /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
+    /// 0.22.1's fusion got the backward of the transposed form wrong (the order-aware filter's
+    /// gradients on the GPU were off by 10^4, then NaN).
+    pub fn forward_axis1(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, c, l] = x.dims();
+        let (mean, var) = match self.uses_batch_stats(&x) {
+            true => {
+                let mean = x.clone().mean_dim(2).mean_dim(0); // [1,C,1]
+                let var = (x.clone() - mean.clone())
+                    .powi_scalar(2)
+                    .mean_dim(2)
+                    .mean_dim(0);
+                self.track(mean.clone().reshape([c]), var.clone().reshape([c]), b * l);
+                (mean, var)
+            }
+            false => {
+                let (mean, var) = self.running(&x.device());
+                (mean.reshape([1, c, 1]), var.reshape([1, c, 1]))
+            }
+        };
+        (x - mean) / (var + self.eps).sqrt() * self.gamma.val().reshape([1, c, 1])
+            + self.beta.val().reshape([1, c, 1])
+    }
+
+    fn uses_batch_stats<const D: usize>(&self, x: &Tensor<D>) -> bool {
+        x.device().is_autodiff() && self.batch_stats.is_enabled()
+    }
+
+    /// Folds a batch's mean and biased variance over `rows` entries into the running estimates.
+    fn track(&self, mean: Tensor<1>, var: Tensor<1>, rows: usize) {
+        let unbiased = var.detach() * (rows as f64 / (rows.max(2) - 1) as f64);
+        let m = self.momentum;
+        let (rm, rv) = self.running(&mean.device());
+        self.running_mean
+            .update((rm * (1.0 - m) + mean.detach() * m).detach());
+        self.running_var
+            .update((rv * (1.0 - m) + unbiased * m).detach());
+    }
+
+    fn running(&self, device: &Device) -> (Tensor<1>, Tensor<1>) {
+        (
+            self.running_mean.value_sync().to_device(device),
+            self.running_var.value_sync().to_device(device),
+        )
     }
 }
 

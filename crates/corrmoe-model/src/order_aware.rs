@@ -47,11 +47,24 @@ impl OaFilter {
         }
     }
 
-    /// `x: [B, M, C]`.
+    /// `x: [B, M, C]`. `bn_m` and `conv_m` act on the cluster axis in place (no transposed copy:
+    /// see `BatchNorm::forward_axis1`): `conv_m(z)[b, j, c] = sum_i W[i, j] z[b, i, c] + bias[j]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let a = self.conv1.forward(x.clone()).swap_dims(1, 2); // [B,C,M]: clusters last
-        let a = a.clone() + self.conv_m.forward(relu(self.bn_m.forward(a)));
-        self.conv3.forward(a.swap_dims(1, 2)) + x
+        let m = x.dims()[1];
+        let a = self.conv1.forward(x.clone());
+        let z = relu(self.bn_m.forward_axis1(a.clone()));
+        let mixed = self
+            .conv_m
+            .weight
+            .val()
+            .transpose()
+            .unsqueeze::<3>()
+            .matmul(z);
+        let mixed = match &self.conv_m.bias {
+            Some(bias) => mixed + bias.val().reshape([1, m, 1]),
+            None => mixed,
+        };
+        self.conv3.forward(a + mixed) + x
     }
 }
 

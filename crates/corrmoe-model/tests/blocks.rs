@@ -352,3 +352,32 @@ fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_trai
         }
     }
 }
+
+#[test]
+fn batch_norm_over_axis_1_equals_channels_last_batch_norm_of_the_transpose() {
+    use corrmoe_model::layers::BatchNorm;
+    let device = Device::flex().autodiff();
+    let (b, c, l) = (3, 5, 7);
+    let x = tensor3(&random(4, b * c * l), [b, c, l], &device);
+    let (by_axis, last) = (BatchNorm::new(c, &device), BatchNorm::new(c, &device));
+    // training: batch statistics, and the running estimates they update
+    let got = values(by_axis.forward_axis1(x.clone()));
+    let want = values(last.forward(x.clone().swap_dims(1, 2)).swap_dims(1, 2));
+    assert_close("training", &got, &want, 1e-5);
+    let running = |bn: &BatchNorm| -> Vec<f32> {
+        let v = bn.running_var.value_sync();
+        let m = bn.running_mean.value_sync();
+        values(Tensor::cat(vec![m, v], 0))
+    };
+    assert_close(
+        "running estimates",
+        &running(&by_axis),
+        &running(&last),
+        1e-5,
+    );
+    // evaluation: the running estimates
+    let x = x.inner();
+    let got = values(by_axis.valid().forward_axis1(x.clone()));
+    let want = values(last.valid().forward(x.swap_dims(1, 2)).swap_dims(1, 2));
+    assert_close("evaluation", &got, &want, 1e-5);
+}
