@@ -211,21 +211,23 @@ fn synth_writes_a_dump_that_reads_back() {
     );
 }
 
+/// `--set` overrides that shrink the paper's model (the default of `bench` and `check`).
+const TINY_MODEL: [&str; 6] = [
+    "model.channels=8",
+    "model.clusters=4",
+    "model.width=16",
+    "model.stack_depth=1",
+    "model.heads=2",
+    "model.stem_resblocks=1",
+];
+
 #[test]
 fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
     let tmp = tempfile::tempdir().unwrap();
     let mut args = vec![
         "bench", "--batch", "2", "--n", "64", "--steps", "1", "--warmup", "1", "--json", "b.json",
     ];
-    for set in [
-        "model.channels=8",
-        "model.clusters=4",
-        "model.width=16",
-        "model.stack_depth=1",
-        "model.heads=2",
-        "model.stem_resblocks=1",
-        "model.dispatch=\"dense\"",
-    ] {
+    for set in TINY_MODEL.iter().chain(&["model.dispatch=\"dense\""]) {
         args.extend(["--set", set]);
     }
     let text = ok(&launch(&args, tmp.path()));
@@ -257,14 +259,7 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
 fn check_compares_outputs_loss_and_gradients_with_the_cpu() {
     let tmp = tempfile::tempdir().unwrap();
     let mut args = vec!["check", "--device", "cpu", "--batch", "2", "--n", "64"];
-    for set in [
-        "model.channels=8",
-        "model.clusters=4",
-        "model.width=16",
-        "model.stack_depth=1",
-        "model.heads=2",
-        "model.stem_resblocks=1",
-    ] {
+    for set in TINY_MODEL {
         args.extend(["--set", set]);
     }
     let text = ok(&launch(&args, tmp.path()));
