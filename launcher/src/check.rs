@@ -120,14 +120,13 @@ fn compare_outputs(report: &mut Report, cpu: Output, dev: Output) -> anyhow::Res
     let kept1 = differing(&ints(k1)?, &ints(d1)?);
     let kept2 = differing(&ints(k2)?, &ints(d2)?);
     println!("| points kept differently (stage 1, stage 2) | {kept1:.2e}, {kept2:.2e} | |");
-    let mut rest = logits;
     for what in ["stage 2 logits w0", "stage 2 logits w1"] {
-        let (a, b) = rest.next().expect("five logit vectors");
+        let (a, b) = logits.next().expect("five logit vectors");
         report.row_if(what, kept1 == 0.0, || {
             Ok(rel_l2(&to_host(a)?, &to_host(b)?))
         });
     }
-    let (a, b) = rest.next().expect("five logit vectors");
+    let (a, b) = logits.next().expect("five logit vectors");
     let same_sets = kept1 == 0.0 && kept2 == 0.0;
     report.row_if("solver-head logits", same_sets, || {
         Ok(rel_l2(&to_host(a)?, &to_host(b)?))

@@ -78,7 +78,7 @@ pub fn run(
 ) -> anyhow::Result<Option<TrainOutcome>> {
     let spec = exp.run.device_spec()?;
     let default_nproc = exp.dist.nproc_per_node.unwrap_or(match spec {
-        DeviceSpec::Cpu => 1,
+        DeviceSpec::Cpu | DeviceSpec::Wgpu => 1,
         DeviceSpec::Cuda(first) => corrmoe_dist::visible_gpus().saturating_sub(first).max(1),
     });
     let env = |k: &str| std::env::var(k).ok();
@@ -144,7 +144,9 @@ fn worker(
     );
     let timeout = Duration::from_secs(exp.dist.collective_timeout_s);
     let collective: Box<dyn Collective> = match device {
-        DeviceSpec::Cpu => corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?,
+        DeviceSpec::Cpu | DeviceSpec::Wgpu => {
+            corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?
+        }
         #[cfg(feature = "cuda")]
         DeviceSpec::Cuda(device_index) => Box::new(corrmoe_dist::Nccl::connect(
             corrmoe_dist::Rendezvous::join(rendezvous)?,

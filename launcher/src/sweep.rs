@@ -245,7 +245,7 @@ pub fn run(
 /// CPU (one member at a time there: the cores are shared).
 fn slots(base: &Experiment, gpus_per_run: usize) -> anyhow::Result<Vec<Option<String>>> {
     let n = match base.run.device_spec()? {
-        DeviceSpec::Cpu => 1,
+        DeviceSpec::Cpu | DeviceSpec::Wgpu => 1,
         DeviceSpec::Cuda(_) => {
             let gpus = corrmoe_dist::visible_gpus();
             if gpus < gpus_per_run {

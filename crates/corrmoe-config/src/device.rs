@@ -12,6 +12,9 @@ use crate::schema::RunConfig;
 pub enum DeviceSpec {
     Cpu,
     Cuda(usize),
+    /// burn's wgpu backend (a build with the `wgpu` feature): the same kernel generator and
+    /// fusion as CUDA, so with Mesa's lavapipe it checks the GPU path on a machine without a GPU.
+    Wgpu,
 }
 
 impl DeviceSpec {
@@ -20,6 +23,7 @@ impl DeviceSpec {
         match self {
             DeviceSpec::Cpu => DeviceSpec::Cpu,
             DeviceSpec::Cuda(i) => DeviceSpec::Cuda(i + local_rank),
+            DeviceSpec::Wgpu => DeviceSpec::Wgpu,
         }
     }
 }
@@ -32,6 +36,7 @@ impl FromStr for DeviceSpec {
         let parsed = match t.as_str() {
             "cpu" => Some(DeviceSpec::Cpu),
             "cuda" => Some(DeviceSpec::Cuda(0)),
+            "wgpu" => Some(DeviceSpec::Wgpu),
             _ => t
                 .strip_prefix("cuda:")
                 .and_then(|i| i.parse().ok())
@@ -42,7 +47,7 @@ impl FromStr for DeviceSpec {
             key: "run.device".into(),
             value: format!("{s:?}"),
             origin: "parsed".into(),
-            reason: "expected \"cpu\", \"cuda\" or \"cuda:<index>\"".into(),
+            reason: "expected \"cpu\", \"cuda\", \"cuda:<index>\" or \"wgpu\"".into(),
         })
     }
 }
@@ -52,6 +57,7 @@ impl fmt::Display for DeviceSpec {
         match self {
             DeviceSpec::Cpu => f.write_str("cpu"),
             DeviceSpec::Cuda(i) => write!(f, "cuda:{i}"),
+            DeviceSpec::Wgpu => f.write_str("wgpu"),
         }
     }
 }

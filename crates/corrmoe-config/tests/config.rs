@@ -407,6 +407,8 @@ fn device_spec_parsing() {
     assert_eq!("cuda:3".parse::<DeviceSpec>().unwrap(), DeviceSpec::Cuda(3));
     assert_eq!(DeviceSpec::Cuda(1).for_local_rank(2), DeviceSpec::Cuda(3));
     assert_eq!(DeviceSpec::Cuda(3).to_string(), "cuda:3");
+    assert_eq!("wgpu".parse::<DeviceSpec>().unwrap(), DeviceSpec::Wgpu);
+    assert_eq!(DeviceSpec::Wgpu.to_string(), "wgpu");
     for bad in ["gpu", "cuda:", "cuda:x", "cuda:-1", ""] {
         let e = bad.parse::<DeviceSpec>().unwrap_err();
         assert_eq!(e.key(), Some("run.device"), "{bad}: {e}");

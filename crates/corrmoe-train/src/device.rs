@@ -3,7 +3,7 @@
 use burn::prelude::{Device, Tensor};
 use corrmoe_config::DeviceSpec;
 
-/// `cpu` is burn's flex backend; `cuda:i` needs a build with the `cuda` feature.
+/// `cpu` is burn's flex backend; `cuda:i` and `wgpu` need builds with those features.
 pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
     match spec {
         DeviceSpec::Cpu => Ok(Device::flex()),
@@ -13,6 +13,13 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
         DeviceSpec::Cuda(i) => anyhow::bail!(
             "run.device = \"cuda:{i}\" but this corrmoe was built without CUDA support; \
              rebuild with `--features cuda` or pass `--device cpu`"
+        ),
+        // wgpu's own choice of adapter; `CUBECL_WGPU_DEFAULT_DEVICE=Cpu` picks lavapipe
+        #[cfg(feature = "wgpu")]
+        DeviceSpec::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+        #[cfg(not(feature = "wgpu"))]
+        DeviceSpec::Wgpu => anyhow::bail!(
+            "run.device = \"wgpu\" but this corrmoe was built without the `wgpu` feature"
         ),
     }
 }
