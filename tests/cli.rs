@@ -257,13 +257,22 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
 
 #[test]
 fn check_compares_outputs_loss_and_gradients_with_the_cpu() {
+    // the CPU against itself: every compared quantity is present and passes
     let tmp = tempfile::tempdir().unwrap();
-    let mut args = vec!["check", "--device", "cpu", "--batch", "2", "--n", "64"];
+    assert_check_passes(command(&check_args("cpu"), tmp.path()));
+}
+
+fn check_args(device: &str) -> Vec<&str> {
+    let mut args = vec!["check", "--device", device, "--batch", "2", "--n", "64"];
     for set in TINY_MODEL {
         args.extend(["--set", set]);
     }
-    let text = ok(&launch(&args, tmp.path()));
-    // the CPU against itself: every compared quantity is present and passes
+    args
+}
+
+/// Every quantity `check` compares is in its table, compared (not skipped) and within tolerance.
+fn assert_check_passes(mut cmd: std::process::Command) {
+    let text = ok(&run(&mut cmd));
     for row in [
         "| kNN graph of the input (k=9), indices differing |",
         "| stage 1 logits w0 |",
@@ -279,4 +288,25 @@ fn check_compares_outputs_loss_and_gradients_with_the_cpu() {
         );
     }
     assert!(text.contains("check passed"), "{text}");
+}
+
+/// The GPU code path (burn-cubecl and its kernel fusion, which CUDA shares with wgpu) against the
+/// CPU, over Mesa's lavapipe (a Vulkan driver on the CPU): the comparison that found the kNN and
+/// order-aware filter bugs of the GPU path, kept as a test so that a model change cannot bring
+/// such a bug back unseen. Needs the `wgpu` feature and `mesa-vulkan-drivers` (.ci/run has both).
+#[cfg(feature = "wgpu")]
+#[test]
+fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
+    let tmp = tempfile::tempdir().unwrap();
+    // cubecl reads cubecl.toml from the working directory: the least autotuning there is (one
+    // sample per candidate, no persistent cache) takes the cold run from 11.5 to 4.5 minutes.
+    std::fs::write(
+        tmp.path().join("cubecl.toml"),
+        "[autotune]\nlevel = \"minimal\"\ndisable_cache = true\n\
+         [autotune.bench]\nmin_samples = 1\nmax_samples = 1\nadaptive = false\n",
+    )
+    .unwrap();
+    let mut cmd = command(&check_args("wgpu"), tmp.path());
+    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu");
+    assert_check_passes(cmd);
 }
