@@ -116,7 +116,7 @@ fn corrupted_or_truncated_checkpoints_are_refused() {
 }
 
 #[test]
-fn eval_on_the_shared_fixture_prints_and_writes_the_metrics() {
+fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
     let tmp = tempfile::tempdir().unwrap();
     let exp = tiny(tmp.path(), "e", 4, "");
     ok(&launch(&[exp.to_str().unwrap()], tmp.path()));
@@ -212,14 +212,6 @@ fn synth_writes_a_dump_that_reads_back() {
 }
 
 /// `--set` overrides that shrink the paper's model (the default of `bench` and `check`).
-const TINY_MODEL: [&str; 6] = [
-    "model.channels=8",
-    "model.clusters=4",
-    "model.width=16",
-    "model.stack_depth=1",
-    "model.heads=2",
-    "model.stem_resblocks=1",
-];
 
 #[test]
 fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
@@ -232,7 +224,7 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
     }
     let text = ok(&launch(&args, tmp.path()));
     for row in [
-        "| train (fwd+loss+bwd+adam) |",
+        "| train step (fwd+loss+bwd+reduce+adam) |",
         "| infer (B=1) |",
         "| prune (B=2",
         // each step is reported as it ends, so a long first (compiling) step is not silent

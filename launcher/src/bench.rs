@@ -6,14 +6,14 @@ use std::time::Instant;
 
 use anyhow::Context;
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
 use corrmoe_data::{Batch, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_dist::Solo;
 use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
 use corrmoe_train::device::{device, to_host};
-use corrmoe_train::loss::LossConfig;
+use corrmoe_train::step::TrainStep;
 use rand::SeedableRng;
 
 #[derive(Args)]
@@ -68,15 +68,22 @@ fn timed<S>(
         let elapsed = t0.elapsed().as_secs_f64() * 1e3;
         let kind = if timed { "" } else { " (warm-up)" };
         eprintln!(
-            "bench: {what} {}/{}{kind}: {elapsed:.1} ms",
+            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch)",
             step + 1,
-            args.warmup + args.steps
+            args.warmup + args.steps,
+            launched().elapsed().as_secs_f64()
         );
         if timed {
             ms.push(elapsed);
         }
     }
     Ok((state, ms))
+}
+
+/// When the process started (the clock of "launch to first step").
+fn launched() -> Instant {
+    static START: std::sync::OnceLock<Instant> = std::sync::OnceLock::new();
+    *START.get_or_init(Instant::now)
 }
 
 fn peak_gib(dev: &Device) -> Option<f64> {
@@ -116,21 +123,8 @@ pub fn synthetic_batch(b: usize, n: usize) -> anyhow::Result<Batch> {
         .context("no batch")??)
 }
 
-/// A batch's inputs on `device`: correspondences `[B, N, 4]`, GT distances `[B, N]` and virtual
-/// correspondences `[B, V, 4]`.
-pub fn batch_tensors(batch: &Batch, device: &Device) -> (Tensor<3>, Tensor<2>, Tensor<3>) {
-    let (b, n) = (batch.xs.len() / (4 * batch.n), batch.n);
-    (
-        Tensor::from_data(TensorData::new(batch.xs.clone(), [b, n, 4]), device),
-        Tensor::from_data(TensorData::new(batch.ys.clone(), [b, n]), device),
-        Tensor::from_data(
-            TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
-            device,
-        ),
-    )
-}
-
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    launched();
     let exp = experiment(args.experiment.as_deref(), &args.set, args.n)?;
     let spec: DeviceSpec = args.device.parse()?;
     let plain = device(&spec)?;
@@ -138,17 +132,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let dev = plain.clone().autodiff();
     let b = args.batch;
     let batch = synthetic_batch(b, args.n)?;
-    let to = |d: &Device| batch_tensors(&batch, d);
-    let loss_cfg = LossConfig {
-        label_threshold: exp.train.label_threshold,
-        ess_weight: exp.train.ess_weight,
-        ess_start: 0,
-        ess_margin: exp.train.ess_margin,
-    };
+    let mut exp = exp;
+    exp.train.ess_start = 0; // every loss term, as late in training
     let model = CorrMoe::new(&exp.model, &dev);
-    let mut optim = AdamConfig::new()
-        .with_epsilon(exp.train.adam_eps as f32)
-        .init();
+    let mut step = TrainStep::new(&exp, &model, &plain);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let sampler = PmixSampler {
         p: args.pmix_p,
@@ -161,32 +148,30 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         args.steps
     );
     let mut losses = Vec::new();
-    // With --phases every phase ends in a device sync: the split of a step, at some cost to it.
-    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    // With --phases each half of the step ends in a device sync: the split, at some cost to it.
+    let mut phases = [Vec::new(), Vec::new()];
+    let sync = || plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"));
     let (model, times) = timed("train", args, model, |model, timed| {
-        let mut t = Instant::now();
-        let mut mark = |i: usize| -> anyhow::Result<()> {
-            if args.phases {
-                plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                if timed {
-                    phases[i].push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                t = Instant::now();
+        let noise = sampler.sample(b, &mut rng);
+        let (model, report) = if args.phases {
+            let t = Instant::now();
+            let grads = step.gradients(&model, &batch, &noise, 1);
+            sync()?;
+            let t_grads = t.elapsed().as_secs_f64() * 1e3;
+            let t = Instant::now();
+            let done = step.update(model, grads, exp.train.lr, false, &mut Solo)?;
+            sync()?;
+            if timed {
+                phases[0].push(t_grads);
+                phases[1].push(t.elapsed().as_secs_f64() * 1e3);
             }
-            Ok(())
+            done
+        } else {
+            step.run(model, &batch, &noise, 1, exp.train.lr, false, &mut Solo)?
         };
-        let (xs, ys, virt) = to(&dev);
-        let out = model.forward(xs, Some(ys), &sampler.sample(b, &mut rng));
-        let loss = loss_cfg.loss(&out, virt, 1);
-        mark(0)?;
-        let grads = GradientsParams::from_grads(loss.total.backward(), &model);
-        mark(1)?;
-        let model = optim.step(exp.train.lr, model, grads);
-        mark(2)?;
-        let value = to_host(loss.total.inner())?;
-        plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        sync()?;
         if timed {
-            losses.push(value[0]);
+            losses.push(report.loss);
         }
         Ok(model)
     })?;
@@ -230,7 +215,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     println!("| mode | ms/step | it/s | peak GiB (reserved) |");
     println!("|---|---|---|---|");
     println!(
-        "| train (fwd+loss+bwd+adam) | {train_ms:.1} | {:.2} | {} |",
+        "| train step (fwd+loss+bwd+reduce+adam) | {train_ms:.1} | {:.2} | {} |",
         1e3 / train_ms,
         peak(train_peak)
     );
@@ -239,10 +224,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         1e3 / infer_ms,
         peak(peak_gib(&plain))
     );
-    if let [fwd, bwd, adam] = phase_ms[..] {
-        println!("| - forward + losses | {fwd:.1} | | |");
-        println!("| - backward | {bwd:.1} | | |");
-        println!("| - adam | {adam:.1} | | |");
+    if let [grads, update] = phase_ms[..] {
+        println!("| - forward + losses + backward | {grads:.1} | | |");
+        println!("| - all-reduce, checks, read-back, adam | {update:.1} | | |");
     }
     println!(
         "| prune (B={b} pairs per pass + poses) | {prune_ms:.1} | {prune_pairs_s:.2} pairs/s | {} |",

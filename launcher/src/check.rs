@@ -11,17 +11,15 @@
 use std::path::PathBuf;
 
 use burn::module::Module;
-use burn::optim::GradientsParams;
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::DeviceSpec;
 use corrmoe_model::knn::knn_indices;
 use corrmoe_model::{CorrMoe, Output, PmixNoise};
 use corrmoe_train::device::{device, to_host};
-use corrmoe_train::grads::Buckets;
-use corrmoe_train::loss::LossConfig;
+use corrmoe_train::step::{TrainStep, batch_tensors};
 
-use crate::bench::{batch_tensors, experiment, synthetic_batch};
+use crate::bench::{experiment, synthetic_batch};
 
 #[derive(Args)]
 pub struct CheckArgs {
@@ -162,8 +160,8 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
         failed: Vec::new(),
     };
 
-    let (xs_c, ys_c, virt_c) = batch_tensors(&batch, &cpu.clone().autodiff());
-    let (xs_d, ys_d, virt_d) = batch_tensors(&batch, &target.clone().autodiff());
+    let (xs_c, ..) = batch_tensors(&batch, &cpu);
+    let (xs_d, ..) = batch_tensors(&batch, &target);
     let k = exp.model.k[0];
     let graph = |xs: &Tensor<3>| ints(knn_indices(xs.clone().detach(), k));
     report.row(
@@ -174,32 +172,29 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
     let model_c = CorrMoe::new(&exp.model, &cpu.clone().autodiff());
     let model_d = model_c.clone().fork(&target.clone().autodiff());
     let off = PmixNoise::off();
-    let inner = |t: &Tensor<3>| t.clone().inner();
     compare_outputs(
         &mut report,
-        model_c.valid().forward(inner(&xs_c), None, &off),
-        model_d.valid().forward(inner(&xs_d), None, &off),
+        model_c.valid().forward(xs_c.clone(), None, &off),
+        model_d.valid().forward(xs_d.clone(), None, &off),
     )?;
 
-    // One training step's loss and gradients (PMix off: its draws are random).
-    let loss_cfg = LossConfig {
-        label_threshold: exp.train.label_threshold,
-        ess_weight: exp.train.ess_weight,
-        ess_start: 0,
-        ess_margin: exp.train.ess_margin,
-    };
-    let step = |model: &CorrMoe, xs, ys, virt| -> anyhow::Result<(f32, Vec<f32>, Vec<i64>)> {
-        let out = model.forward(xs, Some(ys), &off);
-        let routing = out.routing.iter().map(|r| r.clone().flatten::<1>(0, 2));
+    // One training step's loss and gradients (PMix off: its draws are random), as training
+    // computes them.
+    let mut exp = exp;
+    exp.train.ess_start = 0;
+    let step = |model: &CorrMoe, on: &Device| -> anyhow::Result<(f32, Vec<f32>, Vec<i64>)> {
+        let grads = TrainStep::new(&exp, model, on).gradients(model, &batch, &off, 1);
+        let routing = grads
+            .out
+            .routing
+            .iter()
+            .map(|r| r.clone().flatten::<1>(0, 2));
         let routing = ints(Tensor::cat(routing.collect(), 0))?;
-        let loss = loss_cfg.loss(&out, virt, 1);
-        let value = to_host(loss.total.clone().inner())?[0];
-        let mut grads = GradientsParams::from_grads(loss.total.backward(), model);
-        let (_, buckets) = Buckets::flatten(model, &mut grads, usize::MAX);
-        Ok((value, to_host(Tensor::cat(buckets, 0))?, routing))
+        let value = to_host(grads.loss.total.inner())?[0];
+        Ok((value, to_host(Tensor::cat(grads.buckets, 0))?, routing))
     };
-    let (loss_c, grad_c, route_c) = step(&model_c, xs_c, ys_c, virt_c)?;
-    let (loss_d, grad_d, route_d) = step(&model_d, xs_d, ys_d, virt_d)?;
+    let (loss_c, grad_c, route_c) = step(&model_c, &cpu)?;
+    let (loss_d, grad_d, route_d) = step(&model_d, &target)?;
     let same_routes = differing(&route_c, &route_d) == 0.0;
     report.row_if("training loss", same_routes, || {
         Ok(((loss_c - loss_d) / loss_c).abs() as f64)

@@ -20,49 +20,77 @@ use corrmoe_dist::{
     Collective, LaunchFlags, LaunchPlan, Mode, RendezvousConfig, Solo, Transport, WorkerRank,
     plan_launch,
 };
+use corrmoe_train::run_lock::{OWNER_VAR, RunLock};
 use corrmoe_train::trainer::{TrainOptions, TrainOutcome, train};
 
 use crate::RunArgs;
 use crate::supervise::{WorkerSpec, supervise};
 
-/// Where this node sits in a multi-process run (torchrun's flags; the environment of torchrun or
-/// SLURM fills in what is not given).
+/// Where this node sits in a multi-process run (torchrun's flags, in its spellings with `-` or
+/// `_`; the environment of torchrun or SLURM fills in what is not given).
 #[derive(Args, Clone, Debug, Default)]
 pub struct LaunchArgs {
     /// Number of machines.
-    #[arg(long)]
+    #[arg(long, alias = "nnodes")]
     pub nnodes: Option<usize>,
     /// This machine's index, `0..nnodes`.
-    #[arg(long)]
+    #[arg(long, alias = "node_rank")]
     pub node_rank: Option<usize>,
     /// Address of the machine of rank 0 (hosts the rendezvous store).
-    #[arg(long)]
+    #[arg(long, alias = "master_addr")]
     pub master_addr: Option<String>,
     /// Port of the rendezvous store.
-    #[arg(long)]
+    #[arg(long, alias = "master_port")]
     pub master_port: Option<u16>,
-    /// Workers on this machine (default: `dist.nproc_per_node`, else one per visible GPU, 1 on
-    /// CPU).
-    #[arg(long)]
-    pub nproc_per_node: Option<usize>,
+    /// Workers on this machine: a number, or `auto` (one per visible GPU, 1 on CPU; the default
+    /// unless `dist.nproc_per_node` says otherwise).
+    #[arg(long, alias = "nproc_per_node", value_parser = parse_nproc)]
+    pub nproc_per_node: Option<Nproc>,
+}
+
+/// `--nproc-per-node`: a count, or `auto`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Nproc {
+    Auto,
+    Count(usize),
+}
+
+fn parse_nproc(s: &str) -> Result<Nproc, String> {
+    match s {
+        "auto" => Ok(Nproc::Auto),
+        n => n
+            .parse()
+            .map(Nproc::Count)
+            .map_err(|_| format!("{n:?} is neither a number of workers nor `auto`")),
+    }
 }
 
 impl LaunchArgs {
-    fn flags(&self) -> LaunchFlags {
+    fn flags(&self, auto: usize) -> LaunchFlags {
         LaunchFlags {
             nnodes: self.nnodes,
             node_rank: self.node_rank,
             master_addr: self.master_addr.clone(),
             master_port: self.master_port,
-            nproc_per_node: self.nproc_per_node,
+            nproc_per_node: self.nproc_per_node.map(|n| match n {
+                Nproc::Auto => auto,
+                Nproc::Count(n) => n,
+            }),
         }
     }
 }
 
-/// SIGTERM (SLURM's warning before the kill) and SIGUSR1 set the returned flag.
+/// SIGTERM (SLURM's warning before the kill), SIGUSR1 and Ctrl-C (SIGINT) set the returned flag:
+/// the run writes a checkpoint at the end of its step and exits 0. A second Ctrl-C ends the
+/// process at once (exit status 130); a launcher's workers, whose parent-death signal is SIGKILL,
+/// go with it.
 pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    use signal_hook::consts::{SIGINT, SIGTERM, SIGUSR1};
     let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGUSR1] {
+    // Registered first, so it sees the flag as it was before this signal set it.
+    signal_hook::flag::register_conditional_shutdown(SIGINT, 130, Arc::clone(&stop))
+        .context("installing signal handlers")?;
+    for sig in [SIGINT, SIGTERM, SIGUSR1] {
         signal_hook::flag::register(sig, Arc::clone(&stop))
             .context("installing signal handlers")?;
     }
@@ -77,24 +105,37 @@ pub fn run(
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<Option<TrainOutcome>> {
     let spec = exp.run.device_spec()?;
-    let default_nproc = exp.dist.nproc_per_node.unwrap_or(match spec {
+    let gpus = match spec {
         DeviceSpec::Cpu | DeviceSpec::Wgpu => 1,
         DeviceSpec::Cuda(first) => corrmoe_dist::visible_gpus().saturating_sub(first).max(1),
-    });
+    };
+    let default_nproc = exp.dist.nproc_per_node.unwrap_or(gpus);
     let env = |k: &str| std::env::var(k).ok();
-    let mut plan = plan_launch(&args.launch.flags(), env, default_nproc)?;
+    let flags = args.launch.flags(gpus);
+    let mut plan = plan_launch(&flags, env, default_nproc)?;
     match plan.mode {
-        Mode::InProcess => worker(exp, args.resume, &plan, plan.workers[0], stop).map(Some),
-        Mode::Spawn if plan.world_size == 1 && args.launch.nproc_per_node.is_none() => train(
-            exp,
-            TrainOptions {
+        Mode::InProcess => {
+            // Under torchrun or srun rank 0 owns the run; under our launcher, the launcher does.
+            let _lock = (plan.workers[0].rank == 0 && env(OWNER_VAR).is_none())
+                .then(|| RunLock::acquire(&exp.run.dir))
+                .transpose()?;
+            // A group torchrun restarted continues from the latest checkpoint.
+            let restarted = env("TORCHELASTIC_RESTART_COUNT").is_some_and(|n| n.trim() != "0");
+            worker(exp, args.resume || restarted, &plan, plan.workers[0], stop).map(Some)
+        }
+        Mode::Spawn if plan.world_size == 1 && flags.nproc_per_node.is_none() => {
+            let _lock = RunLock::acquire(&exp.run.dir)?;
+            let opts = TrainOptions {
                 resume: args.resume,
                 collective: Box::new(Solo),
                 stop,
-            },
-        )
-        .map(Some),
+            };
+            train(exp, opts).map(Some)
+        }
         Mode::Spawn => {
+            let _lock = (plan.node_rank == 0)
+                .then(|| RunLock::acquire(&exp.run.dir))
+                .transpose()?;
             if plan.nnodes == 1 && args.launch.master_port.is_none() && env("MASTER_PORT").is_none()
             {
                 plan.master_port = free_port()?;
@@ -109,6 +150,7 @@ pub fn run(
             );
             let worker = WorkerSpec {
                 restart_args: vec!["--resume".into()],
+                env: vec![(OWNER_VAR.into(), std::process::id().to_string().into())],
                 stop,
                 ..WorkerSpec::current_exe(worker_args(args))?
             };
@@ -116,9 +158,16 @@ pub fn run(
                 .run
                 .dir
                 .join(format!("launcher-node{}.log", plan.node_rank));
-            let status = supervise(&worker, &plan, exp.dist.max_restarts, &log)?;
-            if !status.success() {
-                bail!("training failed: a worker {status}; see {}", log.display());
+            let ended = supervise(&worker, &plan, exp.dist.max_restarts, &log)?;
+            if !ended.status.success() {
+                match ended.error {
+                    Some(error) => bail!("training failed: {error} (log: {})", log.display()),
+                    None => bail!(
+                        "training failed: a worker {}; see {}",
+                        ended.status,
+                        log.display()
+                    ),
+                }
             }
             Ok(None)
         }

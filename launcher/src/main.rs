@@ -103,9 +103,19 @@ fn keep_freed_memory() {
     }
 }
 
+/// A training error that a restart can cure: a peer died, hung or was slow (anything else, such as
+/// a configuration error or ranks out of step, would happen again).
+fn restartable(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<corrmoe_dist::DistError>()
+            .is_some_and(|d| d.is_transient())
+    })
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
     let cli = Cli::parse();
+    let training = cli.command.is_none();
     let result = match cli.command {
         Some(Command::Info { path, set }) => commands::info(&path, &set),
         Some(Command::Eval(args)) => commands::eval(&args),
@@ -126,7 +136,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            if training && !restartable(&e) {
+                ExitCode::from(supervise::EXIT_FATAL)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

@@ -4,6 +4,7 @@
 //! number of times. Knows nothing of the model: a worker is a program, arguments and the rank
 //! variables of [`LaunchPlan::worker_env`].
 
+use std::collections::HashMap;
 use std::ffi::OsString;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Read, Write};
@@ -19,6 +20,10 @@ use corrmoe_dist::{LaunchPlan, WorkerRank};
 
 /// The environment variable that tells a worker how many times its group was restarted.
 pub const RESTART_VAR: &str = "CORRMOE_RESTART";
+
+/// A worker's exit status for an error that a restart would repeat (a configuration error, ranks
+/// out of step): the group stops at once instead of restarting.
+pub const EXIT_FATAL: u8 = 3;
 
 /// How long a worker has between SIGTERM and SIGKILL by default.
 pub const DEFAULT_GRACE: Duration = Duration::from_secs(10);
@@ -61,18 +66,26 @@ impl WorkerSpec {
     }
 }
 
+/// How a supervised group ended: success, or the exit status of the worker that failed first and
+/// the last `error: ...` line it printed.
+#[derive(Debug)]
+pub struct Ended {
+    pub status: ExitStatus,
+    pub error: Option<String>,
+}
+
 /// Runs `plan.workers` as processes until all exit. Returns success if they all succeed;
-/// otherwise, once `max_restarts` restarts of the whole group are used up, the exit status of the
-/// worker that failed first. `Err` only when a worker cannot be started or the log not written.
+/// otherwise, once `max_restarts` restarts of the whole group are used up (or at once when a
+/// worker exits with [`EXIT_FATAL`]), the worker that failed first. `Err` only when a worker
+/// cannot be started or the log not written.
 ///
-/// Spawn from a thread that outlives the workers (the main thread): each worker is asked to
-/// receive SIGTERM when its parent thread dies, so a killed launcher leaves no orphans.
+/// Spawn from a thread that outlives the workers (the main thread): see [`tie_to_parent`].
 pub fn supervise(
     spec: &WorkerSpec,
     plan: &LaunchPlan,
     max_restarts: u32,
     log: &Path,
-) -> Result<ExitStatus> {
+) -> Result<Ended> {
     let log = Log::open(log)?;
     let mut restart = 0;
     loop {
@@ -87,7 +100,18 @@ pub fn supervise(
                         String::new()
                     }
                 ));
-                return Ok(status);
+                return Ok(Ended {
+                    status,
+                    error: None,
+                });
+            }
+            Outcome::Failed { rank, status } if status.code() == Some(EXIT_FATAL.into()) => {
+                let error = log.last_error(rank);
+                log.note(&format!(
+                    "rank {rank} stopped with an error that a restart would repeat: {}",
+                    error.as_deref().unwrap_or("(no message)")
+                ));
+                return Ok(Ended { status, error });
             }
             Outcome::Failed { rank, status }
                 if restart < max_restarts && !spec.stop.load(Ordering::Relaxed) =>
@@ -103,7 +127,10 @@ pub fn supervise(
                     "rank {rank} {}; no restarts left ({max_restarts} allowed)",
                     describe(status)
                 ));
-                return Ok(status);
+                return Ok(Ended {
+                    status,
+                    error: log.last_error(rank),
+                });
             }
         }
     }
@@ -138,7 +165,7 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
             child,
             status: None,
         };
-        let prefix = format!("[rank {}] ", rank.rank);
+        let prefix = (rank.rank, format!("[rank {}] ", rank.rank));
         for pipe in [
             worker
                 .child
@@ -191,10 +218,12 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
     if let Some(first) = failed {
         // Peers of a dead worker fail within moments (their sockets close), and the dead one may
         // be reaped after them (a killed process with a large heap takes a while to go): whichever
-        // exit was polled first, the cause is a worker killed by a signal if one shows up soon.
+        // exit was polled first, the cause is a worker that stopped on a deterministic error, or
+        // else one killed by a signal, if one shows up soon.
+        let fatal = |s: &ExitStatus| s.code() == Some(EXIT_FATAL.into());
         let mut dead = vec![first];
         let deadline = Instant::now() + Duration::from_secs(2);
-        while !dead.iter().any(|(_, s)| s.signal().is_some())
+        while !dead.iter().any(|(_, s)| s.signal().is_some() || fatal(s))
             && workers.iter().any(|w| w.status.is_none())
             && Instant::now() < deadline
         {
@@ -208,10 +237,9 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
                 }
             }
         }
-        let cause = dead
-            .iter()
+        let cause = (dead.iter().find(|(_, s)| fatal(s)))
+            .or_else(|| dead.iter().find(|(_, s)| s.signal().is_some()))
             .copied()
-            .find(|(_, s)| s.signal().is_some())
             .unwrap_or(first);
         let others: Vec<String> = dead
             .iter()
@@ -258,19 +286,28 @@ fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) 
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
+    tie_to_parent(&mut cmd);
+    cmd.spawn()
+        .with_context(|| format!("starting rank {} ({})", rank.rank, spec.program.display()))
+}
+
+/// Prepares `cmd` for a child this process supervises: the child gets a process group of its own,
+/// so a terminal's Ctrl-C reaches only us and we decide what the child hears (SIGTERM: write a
+/// checkpoint and stop); and it is SIGKILLed when the spawning thread dies, so a launcher that is
+/// killed, or ended by a second Ctrl-C, leaves no orphans.
+pub fn tie_to_parent(cmd: &mut Command) {
     let parent = std::process::id() as libc::pid_t;
-    // SAFETY: only async-signal-safe calls (prctl, getppid, _exit) between fork and exec.
+    // SAFETY: only async-signal-safe calls (setpgid, prctl, getppid, _exit) between fork and exec.
     unsafe {
         cmd.pre_exec(move || {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            libc::setpgid(0, 0);
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
             if libc::getppid() != parent {
-                libc::_exit(1); // the launcher died before the request took hold
+                libc::_exit(1); // the parent died before the request took hold
             }
             Ok(())
         });
     }
-    cmd.spawn()
-        .with_context(|| format!("starting rank {} ({})", rank.rank, spec.program.display()))
 }
 
 /// `sig` to every worker still running.
@@ -344,7 +381,7 @@ fn describe(status: ExitStatus) -> String {
 
 /// Copies a worker's pipe to the log line by line, with the rank prefix. Bytes pass unchanged
 /// (no UTF-8 requirement); a last line without newline is still written.
-fn relay(pipe: Box<dyn Read + Send>, prefix: &str, log: &Log) {
+fn relay(pipe: Box<dyn Read + Send>, (rank, prefix): &(usize, String), log: &Log) {
     let mut reader = BufReader::new(pipe);
     let mut line = Vec::new();
     loop {
@@ -355,16 +392,24 @@ fn relay(pipe: Box<dyn Read + Send>, prefix: &str, log: &Log) {
                 if line.last() == Some(&b'\n') {
                     line.pop();
                 }
+                if let Some(error) = line.strip_prefix(b"error: ") {
+                    log.errors
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .insert(*rank, String::from_utf8_lossy(error).into_owned());
+                }
                 log.line(prefix.as_bytes(), &line);
             }
         }
     }
 }
 
-/// Our stderr and the run's log file, written a whole line at a time.
+/// Our stderr and the run's log file, written a whole line at a time; and each rank's last
+/// `error: ` line.
 #[derive(Clone)]
 struct Log {
     file: Arc<Mutex<File>>,
+    errors: Arc<Mutex<HashMap<usize, String>>>,
 }
 
 impl Log {
@@ -380,7 +425,13 @@ impl Log {
             .with_context(|| format!("opening the log {}", path.display()))?;
         Ok(Log {
             file: Arc::new(Mutex::new(file)),
+            errors: Arc::default(),
         })
+    }
+
+    fn last_error(&self, rank: usize) -> Option<String> {
+        let errors = self.errors.lock().unwrap_or_else(|p| p.into_inner());
+        errors.get(&rank).cloned()
     }
 
     fn line(&self, prefix: &[u8], text: &[u8]) {
@@ -445,7 +496,7 @@ mod tests {
         let spec = sh(
             r#"echo "out $RANK of $WORLD_SIZE on $LOCAL_RANK $CORRMOE_TEST_EXTRA"; echo "err $RANK" >&2; printf 'no newline'"#,
         );
-        let status = supervise(&spec, &plan(2), 3, &log).unwrap();
+        let status = supervise(&spec, &plan(2), 3, &log).unwrap().status;
         assert!(status.success());
         let text = read(&log);
         for needle in [
@@ -463,10 +514,10 @@ mod tests {
     #[test]
     fn the_first_failure_stops_the_others_and_is_returned() {
         let log = log_path("fail");
-        let spec = sh(r#"if [ "$RANK" = 2 ]; then exit 3; fi; exec sleep 30"#);
+        let spec = sh(r#"if [ "$RANK" = 2 ]; then exit 5; fi; exec sleep 30"#);
         let start = Instant::now();
-        let status = supervise(&spec, &plan(3), 0, &log).unwrap();
-        assert_eq!(status.code(), Some(3));
+        let status = supervise(&spec, &plan(3), 0, &log).unwrap().status;
+        assert_eq!(status.code(), Some(5));
         assert!(
             start.elapsed() < Duration::from_secs(10),
             "{:?}",
@@ -474,7 +525,7 @@ mod tests {
         );
         let text = read(&log);
         assert!(
-            text.contains("[launcher] rank 2 exited with status 3; no restarts left (0 allowed)"),
+            text.contains("[launcher] rank 2 exited with status 5; no restarts left (0 allowed)"),
             "{text}"
         );
     }
@@ -485,7 +536,7 @@ mod tests {
         // Rank 0 fails at once, as a peer whose socket closed does; rank 1, the real casualty,
         // is only seen dead half a second later.
         let spec = sh(r#"if [ "$RANK" = 0 ]; then exit 1; fi; sleep 0.5; kill -9 $$"#);
-        let status = supervise(&spec, &plan(2), 0, &log).unwrap();
+        let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
         assert_eq!(status.signal(), Some(libc::SIGKILL));
         let text = read(&log);
         assert!(
@@ -503,7 +554,7 @@ mod tests {
                 exec sleep 30
             fi
             echo "done restart=$CORRMOE_RESTART arg=$1""#);
-        let status = supervise(&spec, &plan(2), 3, &log).unwrap();
+        let status = supervise(&spec, &plan(2), 3, &log).unwrap().status;
         assert!(status.success());
         let text = read(&log);
         for needle in [
@@ -519,10 +570,31 @@ mod tests {
     }
 
     #[test]
+    fn a_deterministic_error_stops_the_group_without_a_restart() {
+        let log = log_path("fatal");
+        // Rank 1 fails as an out-of-step all-reduce does; rank 0 then loses its peer.
+        let spec = sh(r#"echo "try $CORRMOE_RESTART"
+            if [ "$RANK" = 1 ]; then echo "error: rank 1: all-reduce: out of step" >&2; exit 3; fi
+            sleep 0.2; echo "error: rank 0: rank 1 closed the connection" >&2; exit 1"#);
+        let ended = supervise(&spec, &plan(2), 3, &log).unwrap();
+        assert_eq!(ended.status.code(), Some(3));
+        assert_eq!(
+            ended.error.as_deref(),
+            Some("rank 1: all-reduce: out of step")
+        );
+        let text = read(&log);
+        assert_eq!(text.matches("[rank 1] try ").count(), 1, "{text}");
+        assert!(
+            text.contains("[launcher] rank 1 stopped with an error that a restart would repeat: rank 1: all-reduce: out of step"),
+            "{text}"
+        );
+    }
+
+    #[test]
     fn restarts_run_out() {
         let log = log_path("out");
         let spec = sh(r#"echo "try $CORRMOE_RESTART"; exit 5"#);
-        let status = supervise(&spec, &plan(1), 2, &log).unwrap();
+        let status = supervise(&spec, &plan(1), 2, &log).unwrap().status;
         assert_eq!(status.code(), Some(5));
         let text = read(&log);
         assert_eq!(text.matches("[rank 0] try ").count(), 3, "{text}");
@@ -538,7 +610,7 @@ mod tests {
         );
         spec.grace = Duration::from_millis(300);
         let start = Instant::now();
-        let status = supervise(&spec, &plan(2), 0, &log).unwrap();
+        let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
         assert_eq!(status.code(), Some(7));
         assert!(
             start.elapsed() < Duration::from_secs(8),

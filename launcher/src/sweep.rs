@@ -19,6 +19,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use corrmoe_config::{DeviceSpec, Experiment, SweepMember};
 use corrmoe_train::checkpoint::{self, Checkpoints};
+use corrmoe_train::run_lock::RunLock;
 use serde::{Deserialize, Serialize};
 
 use crate::RunArgs;
@@ -93,6 +94,13 @@ pub fn run(
     let sweep = base.sweep.as_ref().expect("a sweep");
     let dir = base.run.dir.clone();
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    // One sweep process owns the sweep directory (and each member's launcher its member's);
+    // the tasks of a SLURM array job run one member each, side by side.
+    let array_task = std::env::var("SLURM_ARRAY_TASK_ID").ok();
+    let _lock = array_task
+        .is_none()
+        .then(|| RunLock::acquire(&dir))
+        .transpose()?;
     let mut manifest = Manifest {
         experiment: std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf()),
         members: members
@@ -114,7 +122,7 @@ pub fn run(
     };
     manifest.write(&dir)?;
 
-    if let Ok(task) = std::env::var("SLURM_ARRAY_TASK_ID") {
+    if let Some(task) = array_task {
         let i: usize = task
             .trim()
             .parse()
@@ -300,6 +308,7 @@ fn spawn(
         // Each member has its own store port (picked by its launcher).
         cmd.env_remove("MASTER_PORT");
     }
+    crate::supervise::tie_to_parent(&mut cmd);
     cmd.spawn()
         .with_context(|| format!("starting sweep member {}", member.name))
 }

@@ -81,8 +81,18 @@ pub fn repo() -> PathBuf {
 }
 
 pub fn fixture() -> PathBuf {
-    repo().join("../shared/data/realpairs/temple_ring-sift-2000-test.hdf5")
+    repo().join("tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5")
 }
+
+/// `--set` overrides that make the default (paper's) model tiny, for bench and check.
+pub const TINY_MODEL: [&str; 6] = [
+    "model.channels=8",
+    "model.clusters=4",
+    "model.width=16",
+    "model.stack_depth=1",
+    "model.heads=2",
+    "model.stem_resblocks=1",
+];
 
 /// A tiny experiment that trains on synthetic data in seconds.
 pub fn tiny(dir: &Path, name: &str, iterations: u64, extra: &str) -> PathBuf {

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt dense base profile phases torch nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt dense base profile phases torch train nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -17,7 +17,8 @@ nccl_dir=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nc
 [ -f "$nccl_dir/libnccl.so.2" ] || nccl_dir=$(dirname "$(find / -name libnccl.so.2 -path '*site-packages*' 2>/dev/null | head -1)")
 echo "NCCL from $nccl_dir"
 mkdir -p /tmp/nccl && ln -sf "$nccl_dir/libnccl.so.2" /tmp/nccl/libnccl.so
-export LD_LIBRARY_PATH="/tmp/nccl:${LD_LIBRARY_PATH:-}"
+# The binary links libhdf5 dynamically and the image may lack it: .device/lib carries it.
+export LD_LIBRARY_PATH="/tmp/nccl:$PWD/.device/lib:${LD_LIBRARY_PATH:-}"
 export NCCL_NVLS_ENABLE=0
 BIN=/tmp/corrmoe-launch BASE=/tmp/corrmoe-base
 [ -x $BIN ] || xz -dc .device/bin/corrmoe-launch.xz > $BIN && chmod +x $BIN
@@ -33,17 +34,7 @@ cubecl_toml() {
   printf '[compilation]\ncache = true\n[compilation.logger]\nlevel = "basic"\nfile = "%s"\nappend = true\n' "$OUT/cubecl.log" > cubecl.toml
   printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s"\nappend = true\n%s' "$OUT/cubecl.log" "${1:-}" >> cubecl.toml
 }
-cubecl_toml[compilation]
-cache = true
-[compilation.logger]
-level = "basic"
-file = "$OUT/cubecl.log"
-append = true
-[autotune.logger]
-level = "minimal"
-file = "$OUT/cubecl.log"
-append = true
-EOF
+cubecl_toml
 [ -f .device/cubecl-env.tar ] && mkdir -p target && tar -xf .device/cubecl-env.tar -C target
 save_cache() { [ -d target/environment ] && tar -cf "$OUT/cubecl-env.tar" -C target environment; }
 
@@ -98,6 +89,15 @@ for stage in "$@"; do
         2>&1 | grep -E "iter|error|finished" | tee "$OUT/solo.txt"
       timeout 75 $BIN experiments/yfcc.toml --device cuda --nproc-per-node 1 "${SYN[@]}" \
         --set 'run.dir="/tmp/nccl"' 2>&1 | grep -E "iter|error|finished|launcher" | tee "$OUT/nccl.txt" ;;
+    train)
+      # A real run through the launcher: NCCL world of one, the shipped quickstart on the GPU,
+      # then eval of its checkpoint on the GPU.
+      rm -rf /tmp/qs
+      timeout ${TRAIN_LIMIT:-150} $BIN experiments/quickstart.toml --device cuda --nproc-per-node 1 \
+        --set 'run.dir="/tmp/qs"' --set train.iterations=${TRAIN_ITERS:-300} 2>&1 | tee "$OUT/train.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
+      ls -la /tmp/qs/checkpoints | tee -a "$OUT/train.txt"
+      $BIN synth --out /tmp/qs/val.hdf5 --pairs 32 --n 256 --seed 9 >/dev/null
+      timeout 60 $BIN eval /tmp/qs --data /tmp/qs/val.hdf5 --device cuda 2>&1 | tee -a "$OUT/train.txt" | tail -8 ;;
     nccl-test)
       # corrmoe-dist's NCCL tests (all-reduce values checked against the host mean; 25 MiB timed),
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried

@@ -247,11 +247,13 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
     let s = &e.dist;
     if let Some(p) = s.nproc_per_node {
         positive("dist.nproc_per_node", p)?;
-        if !t.batch_size.is_multiple_of(p) {
+        if t.batch_size < p {
             fail(
                 "train.batch_size",
                 t.batch_size,
-                format!("is the global batch and must split evenly over dist.nproc_per_node ({p})"),
+                format!(
+                    "is the global batch and must give each of dist.nproc_per_node ({p}) workers a pair"
+                ),
             )?;
         }
     }

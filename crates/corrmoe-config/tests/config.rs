@@ -360,7 +360,12 @@ fn invalid_values_name_the_key() {
             "auc7",
         ),
         ("", &["run.device=gpu"], "run.device", "gpu"),
-        ("", &["dist.nproc_per_node=5"], "train.batch_size", "32"),
+        (
+            "",
+            &["dist.nproc_per_node=5", "train.batch_size=4"],
+            "train.batch_size",
+            "4",
+        ),
         (
             "",
             &["train.stop_after=600000"],

@@ -70,7 +70,7 @@ impl LoaderState {
 /// Training loader settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LoaderConfig {
-    /// Global batch size over all ranks (must be divisible by `world`).
+    /// Global batch size over all ranks (at least `world`; shares differ by at most one).
     pub batch_size: usize,
     /// Cap on correspondences per sample (OANet/CLNet: 2000).
     pub max_points: usize,

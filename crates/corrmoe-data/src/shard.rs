@@ -28,23 +28,25 @@ pub fn global_batch(perm: &[usize], batch_size: usize, j: u64) -> &[usize] {
     &perm[start..start + batch_size]
 }
 
-/// The part of a global batch that `rank` of `world` takes.
+/// The part of a global batch that `rank` of `world` takes: contiguous, sizes differing by at
+/// most one when the batch does not split evenly.
 pub fn rank_slice(global: &[usize], rank: usize, world: usize) -> &[usize] {
     let b = global.len();
     &global[rank * b / world..(rank + 1) * b / world]
 }
 
-/// Checks that a global batch of `batch_size` splits evenly over `world` ranks and that
-/// `rank` is one of them.
+/// Checks that a global batch of `batch_size` gives every one of `world` ranks at least one pair
+/// and that `rank` is one of them.
 pub fn check_sharding(batch_size: usize, rank: usize, world: usize) -> Result<()> {
     if world == 0 || batch_size == 0 {
         return Err(DataError::Config(format!(
             "batch size ({batch_size}) and world size ({world}) must be positive"
         )));
     }
-    if !batch_size.is_multiple_of(world) {
+    if batch_size < world {
         return Err(DataError::Config(format!(
-            "the global batch size {batch_size} is not divisible by the world size {world}"
+            "the global batch size {batch_size} is smaller than the world size {world}: some \
+             ranks would get no pair"
         )));
     }
     if rank >= world {
@@ -80,7 +82,10 @@ mod tests {
                 .collect();
             assert_eq!(joined, global);
         }
-        assert!(check_sharding(32, 0, 3).is_err());
+        let uneven: Vec<usize> = (0..3).map(|r| rank_slice(&global, r, 3).len()).collect();
+        assert_eq!(uneven, [10, 11, 11]);
+        check_sharding(32, 0, 3).unwrap();
+        assert!(check_sharding(2, 0, 3).is_err());
         assert!(check_sharding(32, 4, 4).is_err());
         assert_eq!(batches_per_epoch(53, 8), 6);
         assert_eq!(global_batch(&global, 8, 3), &global[24..32]);

@@ -187,9 +187,9 @@ fn bad_configurations_are_rejected() {
         Err(e) => e,
         Ok(_) => panic!("accepted"),
     };
-    let e = err(config(6, 0, 4), LoaderState::default());
+    let e = err(config(3, 0, 4), LoaderState::default());
     assert!(
-        matches!(e, DataError::Config(_)) && e.to_string().contains("not divisible"),
+        matches!(e, DataError::Config(_)) && e.to_string().contains("smaller than the world size"),
         "{e}"
     );
     assert!(matches!(

@@ -107,6 +107,21 @@ pub enum DistError {
     },
 }
 
+impl DistError {
+    /// Whether the failure can pass with a restart (a peer that died, hung or was slow to
+    /// start), as opposed to one every restart would repeat (a configuration or a layout
+    /// mismatch).
+    pub fn is_transient(&self) -> bool {
+        !matches!(
+            self,
+            DistError::Env { .. }
+                | DistError::Flag { .. }
+                | DistError::OutOfStep { .. }
+                | DistError::Tensor { .. }
+        )
+    }
+}
+
 /// A duration printed the way people write timeouts: `5s`, `1.5s`, `250ms`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Secs(pub Duration);

@@ -205,6 +205,17 @@ fn torchrun_worker(flags: &LaunchFlags, env: &Env) -> Result<LaunchPlan, DistErr
         .unwrap_or_else(|| DEFAULT_MASTER_ADDR.into());
     let master_port = match flags.master_port {
         Some(p) => p,
+        // torchrun's agent serves its own store on MASTER_PORT; ours goes on the next port.
+        None if env.get("TORCHELASTIC_USE_AGENT_STORE").as_deref() == Some("True") => env
+            .port("MASTER_PORT")?
+            .unwrap_or(DEFAULT_MASTER_PORT)
+            .checked_add(1)
+            .ok_or_else(|| {
+                env.invalid(
+                    "MASTER_PORT",
+                    "is torchrun's store; corrmoe's goes on MASTER_PORT + 1, which must exist",
+                )
+            })?,
         None => env.port("MASTER_PORT")?.unwrap_or(DEFAULT_MASTER_PORT),
     };
     Ok(LaunchPlan {
@@ -573,6 +584,29 @@ mod tests {
         let ranks: Vec<_> = plan.workers.iter().map(|w| w.rank).collect();
         assert_eq!(ranks, vec![4, 5, 6, 7]);
         assert!(plan.workers.iter().all(|w| w.world_size == 8));
+    }
+
+    #[test]
+    fn under_torchrun_the_store_takes_the_port_after_the_agent_s() {
+        let vars = [
+            ("RANK", "1"),
+            ("WORLD_SIZE", "2"),
+            ("LOCAL_RANK", "1"),
+            ("MASTER_ADDR", "localhost"),
+            ("MASTER_PORT", "39139"),
+        ];
+        let plan = plan_launch(&LaunchFlags::default(), env(&vars), 1).unwrap();
+        assert_eq!(plan.master(), "localhost:39139");
+        let mut agent = vars.to_vec();
+        agent.push(("TORCHELASTIC_USE_AGENT_STORE", "True"));
+        let plan = plan_launch(&LaunchFlags::default(), env(&agent), 1).unwrap();
+        assert_eq!(plan.master(), "localhost:39140");
+        agent[4] = ("MASTER_PORT", "65535");
+        let err = plan_launch(&LaunchFlags::default(), env(&agent), 1).unwrap_err();
+        assert!(
+            err.to_string().starts_with("MASTER_PORT=\"65535\""),
+            "{err}"
+        );
     }
 
     #[test]

@@ -8,9 +8,9 @@ use serde_json::Value;
 fn baseline() -> Value {
     let path = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/data/realpairs/temple_ring-opencv-baseline.json"
+        "/../../tests/fixtures/realpairs/temple_ring-opencv-baseline.json"
     );
-    let text = std::fs::read_to_string(path).expect("baseline JSON in shared/data/realpairs");
+    let text = std::fs::read_to_string(path).expect("baseline JSON in tests/fixtures/realpairs");
     // Python's json writes non-finite floats as bare tokens; make them parseable (null = failure).
     let text = text
         .replace("-Infinity", "null")

@@ -110,6 +110,10 @@ impl BatchNorm {
             .update((rm * (1.0 - m) + mean.detach() * m).detach());
         self.running_var
             .update((rv * (1.0 - m) + unbiased * m).detach());
+        // Commit now (burn keeps an update pending per thread until the next read): a module
+        // visitor then sees this step's estimates, which the training step averages over ranks.
+        self.running_mean.value_sync();
+        self.running_var.value_sync();
     }
 
     fn running(&self, device: &Device) -> (Tensor<1>, Tensor<1>) {

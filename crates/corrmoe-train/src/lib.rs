@@ -4,6 +4,7 @@
 //! The loop in [`trainer`] reads like torchtitan's: it calls components for data, parallelism,
 //! checkpointing and metrics and keeps only the order of a step.
 
+pub mod adam;
 pub mod checkpoint;
 pub mod device;
 pub mod eval;
@@ -13,7 +14,9 @@ pub mod inspect;
 pub mod loss;
 pub mod predict;
 pub mod progress;
+pub mod run_lock;
 pub mod schedule;
+pub mod step;
 pub mod tensorboard;
 pub mod trainer;
 

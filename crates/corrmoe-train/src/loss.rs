@@ -55,6 +55,15 @@ pub fn essential(e_hat: Tensor<2>, virt: Tensor<3>, margin: f64) -> Tensor<1> {
 }
 
 impl LossConfig {
+    pub fn new(t: &corrmoe_config::TrainConfig) -> Self {
+        Self {
+            label_threshold: t.label_threshold,
+            ess_weight: t.ess_weight,
+            ess_start: t.ess_start,
+            ess_margin: t.ess_margin,
+        }
+    }
+
     /// `L = sum of the 5 classification terms + tau * L_ess` (the latter from `ess_start`).
     pub fn loss(&self, out: &Output, virt: Tensor<3>, step: u64) -> Loss {
         let labels = out.labels.as_ref().expect("training forward needs labels");

@@ -7,13 +7,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, bail};
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
 use corrmoe_config::{DataSource, Experiment, Split, model_diff};
 use corrmoe_data::{
-    Batch, EvalPairs, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic,
+    EvalPairs, Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic,
 };
 use corrmoe_dist::Collective;
 use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
@@ -24,12 +23,11 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{self, Checkpoints};
 use crate::device::{device, to_host};
 use crate::eval::{Evaluation, evaluate};
-use crate::grads::{Buckets, squared_norm};
 use crate::inspect::param_digest;
-use crate::loss::LossConfig;
 use crate::predict::predict;
 use crate::progress::{Progress, Step};
 use crate::schedule::{PmixSchedule, learning_rate};
+use crate::step::TrainStep;
 use crate::tensorboard::Tensorboard;
 
 /// What a checkpoint's header holds besides the model and optimizer records.
@@ -127,17 +125,6 @@ pub fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> 
     }
 }
 
-fn tensors(batch: &Batch, device: &Device) -> (Tensor<3>, Tensor<2>, Tensor<3>) {
-    let (b, n) = (batch.b, batch.n);
-    let xs = Tensor::from_data(TensorData::new(batch.xs.clone(), [b, n, 4]), device);
-    let ys = Tensor::from_data(TensorData::new(batch.ys.clone(), [b, n]), device);
-    let virt = Tensor::from_data(
-        TensorData::new(batch.virt.clone(), [b, batch.virt.len() / (4 * b), 4]),
-        device,
-    );
-    (xs, ys, virt)
-}
-
 /// Run (or resume) the training described by `exp`; returns after the last iteration or after a
 /// requested stop, each with a checkpoint written.
 pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOutcome> {
@@ -155,7 +142,6 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     if t.deterministic {
         model = model.sample_independent();
     }
-    let mut optim = AdamConfig::new().with_epsilon(t.adam_eps as f32).init();
     let mut state = TrainerState {
         iteration: 0,
         loader: LoaderState::default(),
@@ -175,6 +161,7 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     } else {
         None
     };
+    let mut optimizer = None;
     if let Some(path) = &resumed_from {
         let ck = checkpoint::load::<TrainerState>(path)?;
         let saved: Experiment = Experiment::from_toml_str(&ck.state.config).with_context(|| {
@@ -193,13 +180,16 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             ck.section("model").context("checkpoint has no model")?,
             path,
         )?;
-        optim = optim
-            .from_bytes(Bytes::from_bytes_vec(
-                ck.section("optimizer")
-                    .context("checkpoint has no optimizer")?
-                    .to_vec(),
-            ))
-            .with_context(|| format!("{}: optimizer state", path.display()))?;
+        let adam = match (ck.section("adam"), ck.section("optimizer")) {
+            (Some(adam), _) => adam,
+            (None, Some(_)) => bail!(
+                "{}: holds burn's optimizer record (written by corrmoe before its own Adam), \
+                 which cannot be resumed; start a new run",
+                path.display()
+            ),
+            (None, None) => bail!("{}: checkpoint has no optimizer state", path.display()),
+        };
+        optimizer = Some((adam.to_vec(), path));
         state = ck.state;
         if state.rng.len() != world {
             bail!(
@@ -210,6 +200,12 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
         }
     }
     let mut rng = state.rng[rank].restore()?;
+    // After the model is loaded: the step's bucket layout names the model's parameters.
+    let mut step = TrainStep::new(exp, &model, &plain);
+    if let Some((adam, path)) = optimizer {
+        step.restore_optimizer(&adam)
+            .with_context(|| path.display().to_string())?;
+    }
 
     let train_source = source(exp, Split::Train)?.context("no training data")?;
     let train_pairs = train_source.len();
@@ -224,17 +220,10 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
     };
     let mut loader = Loader::new(train_source, loader_cfg, state.loader)?;
     let schedule = PmixSchedule::new(&exp.model, t, train_pairs);
-    let loss_cfg = LossConfig {
-        label_threshold: t.label_threshold,
-        ess_weight: t.ess_weight,
-        ess_start: t.ess_start,
-        ess_margin: t.ess_margin,
-    };
     let stop_at = t
         .stop_after
         .map(|s| s.min(t.iterations))
         .unwrap_or(t.iterations);
-    let bucket_elems = exp.dist.bucket_mb.max(1) * (1 << 20) / 4;
     let val_source = if rank == 0 {
         source(exp, Split::Val)?
     } else {
@@ -273,32 +262,24 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             }
             .sample(batch.b, &mut rng)
         };
-        let (xs, ys, virt) = tensors(&batch, &dev);
-        let out = model.forward(xs, Some(ys), &noise);
-        let loss = loss_cfg.loss(&out, virt, state.iteration);
-        let mut grads = GradientsParams::from_grads(loss.total.backward(), &model);
-        let (layout, mut buckets) = Buckets::flatten(&model, &mut grads, bucket_elems);
-        // The loss and the stop request travel with the gradients: every rank sees the global
-        // mean loss, skips the same steps and stops at the same iteration; one readback a step.
-        let stop_requested = opts.stop.load(Ordering::Relaxed);
-        let flag = Tensor::<1>::from_floats([if stop_requested { 1.0 } else { 0.0 }], &plain);
-        buckets.push(Tensor::cat(vec![loss.total.clone().inner(), flag], 0));
-        buckets = opts.collective.all_reduce_mean(buckets)?;
-        let shared = buckets.pop().expect("loss and stop flag");
-        let checks = Tensor::cat(vec![shared, squared_norm(&buckets).expect("gradients")], 0);
-        let [loss_value, stop_flag, grad_sq]: [f32; 3] =
-            to_host(checks)?.try_into().expect("three scalars");
-        let stop_all = stop_flag > 0.0;
+        let lr = learning_rate(t, state.iteration);
+        let (next, report) = step.run(
+            model,
+            &batch,
+            &noise,
+            state.iteration,
+            lr,
+            opts.stop.load(Ordering::Relaxed),
+            opts.collective.as_mut(),
+        )?;
+        model = next;
+        let (loss_value, stop_all) = (report.loss, report.stop);
         state.iteration += 1;
-        let lr = learning_rate(t, state.iteration - 1);
-        if loss_value.is_finite() && grad_sq.is_finite() {
-            layout.restore(buckets, &mut grads);
-            model = optim.step(lr, model, grads);
-        } else {
+        if !report.applied {
             state.skipped_steps += 1;
             progress.println(&format!(
-                "corrmoe: iteration {}: non-finite loss ({loss_value}) or gradient norm² ({grad_sq}); step skipped ({} so far)",
-                state.iteration, state.skipped_steps
+                "corrmoe: iteration {}: non-finite loss ({loss_value}) or gradient norm² ({}); step skipped ({} so far)",
+                state.iteration, report.grad_sq, state.skipped_steps
             ));
         }
         let log_now = state.iteration % t.log_every.max(1) == 0 || state.iteration == stop_at;
@@ -319,7 +300,13 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             reduce_mark = (state.iteration, busy);
         }
         if let Some(tb) = tb.as_mut().filter(|_| log_now) {
-            log_step(tb, state.iteration, &loss, &out.routing, exp.model.experts)?;
+            log_step(
+                tb,
+                state.iteration,
+                &report.terms,
+                &report.routing,
+                exp.model.experts,
+            )?;
             tb.scalar("train/lr", state.iteration, lr);
             tb.scalar("train/p_mix", state.iteration, p);
             tb.scalar(
@@ -354,7 +341,7 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
                     state.best = Some((metric, state.iteration));
                     state.loader = loader.state();
                     state.rng[rank] = RngState::of(&rng);
-                    save_best(&checkpoints, &state, &model, &optim)?;
+                    save_best(&checkpoints, &state, &model, &step)?;
                     progress.println(&format!(
                         "corrmoe: new best {} = {metric:.2} at iteration {}",
                         t.select_metric, state.iteration
@@ -380,7 +367,7 @@ pub fn train(exp: &Experiment, mut opts: TrainOptions) -> anyhow::Result<TrainOu
             state.rng[rank] = RngState::of(&rng);
             gather_rng_states(&mut state, opts.collective.as_mut())?;
             if rank == 0 {
-                let path = save(&checkpoints, &state, &model, &optim)?;
+                let path = save(&checkpoints, &state, &model, &step)?;
                 last_checkpoint = Some(path);
             }
             opts.collective.barrier()?;
@@ -566,10 +553,7 @@ fn gather_rng_states(
     Ok(())
 }
 
-fn sections(
-    model: &CorrMoe,
-    optim: &ModuleOptimizer,
-) -> anyhow::Result<[(&'static str, Bytes); 2]> {
+fn sections(model: &CorrMoe, step: &TrainStep) -> anyhow::Result<[(&'static str, Vec<u8>); 2]> {
     // `valid()` commits the batch-norm running statistics of the last step, which burn keeps
     // pending (per thread) until the next update: without it a checkpoint lags them by one step
     // and a resumed run drifts from an uninterrupted one.
@@ -578,17 +562,19 @@ fn sections(
         .into_record()
         .into_bytes()
         .context("serialising the model")?;
-    let optim_bytes = optim.into_bytes().context("serialising the optimizer")?;
-    Ok([("model", model_bytes), ("optimizer", optim_bytes)])
+    Ok([
+        ("model", model_bytes.to_vec()),
+        ("adam", step.optimizer_bytes()?),
+    ])
 }
 
 fn save(
     checkpoints: &Checkpoints,
     state: &TrainerState,
     model: &CorrMoe,
-    optim: &ModuleOptimizer,
+    step: &TrainStep,
 ) -> anyhow::Result<PathBuf> {
-    let s = sections(model, optim)?;
+    let s = sections(model, step)?;
     Ok(checkpoints.save(
         state.iteration,
         state,
@@ -600,9 +586,9 @@ fn save_best(
     checkpoints: &Checkpoints,
     state: &TrainerState,
     model: &CorrMoe,
-    optim: &ModuleOptimizer,
+    step: &TrainStep,
 ) -> anyhow::Result<PathBuf> {
-    let s = sections(model, optim)?;
+    let s = sections(model, step)?;
     Ok(checkpoints.save_best(state, &[(s[0].0, &s[0].1[..]), (s[1].0, &s[1].1[..])])?)
 }
 

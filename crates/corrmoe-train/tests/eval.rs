@@ -11,9 +11,9 @@ use corrmoe_train::eval::{Evaluation, Prediction, evaluate, ransac_baseline};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
-fn shared(file: &str) -> PathBuf {
+fn fixture(file: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/realpairs")
+        .join("../../tests/fixtures/realpairs")
         .join(file)
 }
 
@@ -54,7 +54,7 @@ fn synthetic_pairs(pairs: usize, n: usize, seed: u64) -> EvalPairs {
 }
 
 fn opencv_all_auc() -> [f64; 3] {
-    let text = std::fs::read_to_string(shared("temple_ring-opencv-baseline.json")).unwrap();
+    let text = std::fs::read_to_string(fixture("temple_ring-opencv-baseline.json")).unwrap();
     // Python's json writes non-finite floats as bare tokens.
     let text = text
         .replace("-Infinity", "null")
@@ -67,7 +67,7 @@ fn opencv_all_auc() -> [f64; 3] {
 
 #[test]
 fn ransac_baseline_on_the_real_fixture_matches_or_beats_opencv() {
-    let data = shared("temple_ring-sift-2000-test.hdf5");
+    let data = fixture("temple_ring-sift-2000-test.hdf5");
     let cfg = EvalConfig::default();
     let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
     let start = Instant::now();

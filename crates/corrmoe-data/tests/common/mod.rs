@@ -6,7 +6,7 @@ use corrmoe_data::{Pair, SyntheticParams, synthetic};
 
 pub fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/realpairs/temple_ring-sift-2000-test.hdf5")
+        .join("../../tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5")
 }
 
 /// A writable copy of the fixture in a fresh temporary directory.

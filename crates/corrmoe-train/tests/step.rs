@@ -1,0 +1,152 @@
+//! The training step's parts: one bucket layout whatever a rank's step used, and Adam.
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use corrmoe_config::Experiment;
+use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_model::{CorrMoe, PmixNoise};
+use corrmoe_train::adam::Adam;
+use corrmoe_train::device::to_host;
+use corrmoe_train::grads::Buckets;
+use corrmoe_train::inspect::param_values;
+use corrmoe_train::step::batch_tensors;
+
+fn tiny(experts: usize) -> Experiment {
+    Experiment::from_toml_str(&format!(
+        "[data]\nn = 64\n[model]\nchannels = 8\nclusters = 4\nwidth = 16\nstack_depth = 1\n\
+         heads = 2\nstem_resblocks = 1\nexperts = {experts}\ntop_k = 1\ndispatch = \"sparse\"\n"
+    ))
+    .unwrap()
+}
+
+fn numel<M: Module>(model: &M) -> usize {
+    param_values(model).iter().map(|(_, _, v)| v.len()).sum()
+}
+
+#[test]
+fn experts_without_tokens_are_reduced_as_zeros_in_the_same_layout() {
+    let exp = tiny(16);
+    let (cpu, dev) = (Device::flex(), Device::flex().autodiff());
+    cpu.seed(3);
+    let model = CorrMoe::new(&exp.model, &dev);
+    let buckets = Buckets::new(&model, 5000);
+    let sizes = buckets.sizes();
+    assert!(sizes.len() > 1, "{sizes:?}");
+    assert_eq!(sizes.iter().sum::<usize>(), numel(&model));
+
+    // One pair, 16 experts, top-1: some experts get no token, so have no gradient.
+    let params = SyntheticParams {
+        pairs: 1,
+        n: 64,
+        outlier_ratio: 0.5,
+        noise_px: 1.0,
+        seed: 1,
+    };
+    let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
+    let config = LoaderConfig {
+        batch_size: 1,
+        max_points: 64,
+        prefetch: 1,
+        ..LoaderConfig::default()
+    };
+    let mut loader = Loader::new(source, config, LoaderState::default()).unwrap();
+    let batch = loader.next().unwrap().unwrap();
+    let (xs, ys, _) = batch_tensors(&batch, &dev);
+    let out = model.forward(xs, Some(ys), &PmixNoise::off());
+    let loss = out
+        .logits
+        .iter()
+        .map(|l| l.clone().mean())
+        .reduce(|a, b| a + b)
+        .unwrap();
+    let mut grads = GradientsParams::from_grads(loss.backward(), &model);
+    let with_grad = grads.len();
+    let total = param_values(&model).len();
+    assert!(
+        with_grad < total,
+        "every one of {total} parameters got a gradient"
+    );
+
+    let flat = buckets.flatten(&mut grads, &cpu);
+    let got: Vec<usize> = flat.iter().map(|b| b.dims()[0]).collect();
+    assert_eq!(got, sizes);
+    let values: Vec<f32> = flat.into_iter().flat_map(|b| to_host(b).unwrap()).collect();
+    assert!(values.iter().any(|&v| v != 0.0));
+    // Nothing at all: zeros of the same layout.
+    let zeros = buckets.flatten(&mut GradientsParams::new(), &cpu);
+    assert_eq!(zeros.iter().map(|b| b.dims()[0]).collect::<Vec<_>>(), sizes);
+    assert!(
+        zeros
+            .into_iter()
+            .all(|b| to_host(b).unwrap().iter().all(|&v| v == 0.0))
+    );
+}
+
+/// The same layer every call (its parameters are initialised here, not lazily at first use).
+fn linear(dev: &Device) -> Linear {
+    dev.seed(11);
+    let layer = LinearConfig::new(5, 3).init(dev);
+    weights(&layer);
+    layer
+}
+
+fn gradient(model: &Linear, dev: &Device, step: usize) -> GradientsParams {
+    let x = Tensor::<2>::from_floats(
+        [
+            [1.0, -2.0, 0.5, 3.0, step as f32],
+            [0.1, 0.2, -0.3, 0.4, 1.0],
+        ],
+        dev,
+    );
+    let loss = model.forward(x).powi_scalar(2).sum();
+    GradientsParams::from_grads(loss.backward(), model)
+}
+
+fn weights(model: &Linear) -> Vec<f32> {
+    let w = |p: &Param<Tensor<2>>| to_host(p.val()).unwrap();
+    let mut v = w(&model.weight);
+    v.extend(to_host(model.bias.as_ref().unwrap().val()).unwrap());
+    v
+}
+
+#[test]
+fn adam_on_buckets_takes_burn_s_adam_steps_and_resumes_exactly() {
+    let (cpu, dev) = (Device::flex(), Device::flex().autodiff());
+    let eps = 1e-8;
+    let mut theirs = linear(&dev);
+    let mut burn_adam = AdamConfig::new().with_epsilon(eps as f32).init();
+    let mut ours = linear(&dev);
+    assert_eq!(weights(&theirs), weights(&ours));
+    let buckets = Buckets::new(&ours, 7); // weight (15) and bias (3) in buckets of their own
+    let mut adam = Adam::new(eps);
+    for step in 0..4 {
+        let grads = gradient(&theirs, &dev, step);
+        theirs = burn_adam.step(1e-2, theirs, grads);
+        let flat = buckets.flatten(&mut gradient(&ours, &dev, step), &cpu);
+        ours = buckets.apply(ours, adam.step(1e-2, &flat));
+    }
+    for (a, b) in weights(&theirs).iter().zip(weights(&ours)) {
+        assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+    }
+
+    // The saved state continues exactly, also in buckets of another size.
+    let saved = adam.to_bytes().unwrap();
+    let other = Buckets::new(&ours, 1 << 20);
+    let mut resumed = Adam::new(eps);
+    resumed.load(&saved, &other.sizes(), &cpu).unwrap();
+    let a = buckets.apply(
+        ours.clone(),
+        adam.step(1e-2, &buckets.flatten(&mut gradient(&ours, &dev, 9), &cpu)),
+    );
+    let b = other.apply(
+        ours.clone(),
+        resumed.step(1e-2, &other.flatten(&mut gradient(&ours, &dev, 9), &cpu)),
+    );
+    assert_eq!(weights(&a), weights(&b));
+    let err = Adam::new(eps)
+        .load(&saved[..saved.len() - 4], &other.sizes(), &cpu)
+        .unwrap_err();
+    assert!(err.to_string().contains("values"), "{err}");
+}
