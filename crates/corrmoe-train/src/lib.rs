@@ -11,6 +11,7 @@ pub mod eval;
 pub mod export;
 pub mod grads;
 pub mod inspect;
+pub mod logger;
 pub mod loss;
 pub mod predict;
 pub mod progress;
@@ -19,5 +20,6 @@ pub mod schedule;
 pub mod step;
 pub mod tensorboard;
 pub mod trainer;
+pub mod validator;
 
 pub use trainer::{TrainOptions, TrainOutcome, train};

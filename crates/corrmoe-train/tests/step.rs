@@ -6,6 +6,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use corrmoe_config::Experiment;
 use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
+use corrmoe_model::network::is_running_stat;
 use corrmoe_model::{CorrMoe, PmixNoise};
 use corrmoe_train::adam::Adam;
 use corrmoe_train::device::to_host;
@@ -34,7 +35,9 @@ fn experts_without_tokens_are_reduced_as_zeros_in_the_same_layout() {
     let buckets = Buckets::new(&model, 5000);
     let sizes = buckets.sizes();
     assert!(sizes.len() > 1, "{sizes:?}");
-    assert_eq!(sizes.iter().sum::<usize>(), numel(&model));
+    // Every trainable parameter; the batch-norm running statistics travel apart.
+    assert_eq!(sizes.iter().sum::<usize>(), model.parameter_count());
+    assert!(numel(&model) > model.parameter_count());
 
     // One pair, 16 experts, top-1: some experts get no token, so have no gradient.
     let params = SyntheticParams {
@@ -63,10 +66,13 @@ fn experts_without_tokens_are_reduced_as_zeros_in_the_same_layout() {
         .unwrap();
     let mut grads = GradientsParams::from_grads(loss.backward(), &model);
     let with_grad = grads.len();
-    let total = param_values(&model).len();
+    let trainable = param_values(&model)
+        .iter()
+        .filter(|(path, _, _)| !is_running_stat(path.rsplit('.').next().unwrap_or("")))
+        .count();
     assert!(
-        with_grad < total,
-        "every one of {total} parameters got a gradient"
+        with_grad < trainable,
+        "all {trainable} parameters have a gradient"
     );
 
     let flat = buckets.flatten(&mut grads, &cpu);
@@ -84,9 +90,8 @@ fn experts_without_tokens_are_reduced_as_zeros_in_the_same_layout() {
     );
 }
 
-/// The same layer every call (its parameters are initialised here, not lazily at first use).
+/// A layer with its parameters initialised now (burn would do it lazily, at first use).
 fn linear(dev: &Device) -> Linear {
-    dev.seed(11);
     let layer = LinearConfig::new(5, 3).init(dev);
     weights(&layer);
     layer
@@ -117,8 +122,7 @@ fn adam_on_buckets_takes_burn_s_adam_steps_and_resumes_exactly() {
     let eps = 1e-8;
     let mut theirs = linear(&dev);
     let mut burn_adam = AdamConfig::new().with_epsilon(eps as f32).init();
-    let mut ours = linear(&dev);
-    assert_eq!(weights(&theirs), weights(&ours));
+    let mut ours = theirs.clone();
     let buckets = Buckets::new(&ours, 7); // weight (15) and bias (3) in buckets of their own
     let mut adam = Adam::new(eps);
     for step in 0..4 {

@@ -1,0 +1,134 @@
+//! Validation every `train.val_every` steps (and at the last): rank 0 evaluates the model on the
+//! validation split, logs the metrics to TensorBoard and `metrics.jsonl`, and reports the
+//! `train.select_metric` value; the other ranks wait.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::Context;
+use burn::module::Module;
+use corrmoe_config::{Experiment, Split};
+use corrmoe_data::{EvalPairs, Source};
+
+use crate::eval::{Evaluation, evaluate};
+use crate::logger::StepLogger;
+use crate::predict::predict;
+use crate::tensorboard::Tensorboard;
+use crate::trainer::{Session, source};
+
+pub struct Validator {
+    /// Rank 0's validation pairs.
+    pairs: Option<Source>,
+    every: u64,
+    /// `train.select_metric`.
+    metric: String,
+}
+
+impl Validator {
+    pub fn new(s: &Session) -> anyhow::Result<Self> {
+        let exp: &Experiment = &s.exp;
+        Ok(Self {
+            pairs: if s.rank == 0 {
+                source(exp, Split::Val)?
+            } else {
+                None
+            },
+            every: exp.train.val_every.max(1),
+            metric: exp.train.select_metric.clone(),
+        })
+    }
+
+    /// When due, the selected metric (rank 0; `None` elsewhere and when not due).
+    pub fn validate(
+        &self,
+        s: &mut Session,
+        logger: &mut StepLogger,
+    ) -> anyhow::Result<Option<f64>> {
+        let it = s.state.iteration;
+        if it % self.every != 0 && it != s.stop_at {
+            return Ok(None);
+        }
+        let mut metric = None;
+        if let Some(val) = &self.pairs {
+            let model = s.model.valid();
+            let pairs = EvalPairs::new(val.clone(), 2)?;
+            let e = evaluate(pairs, &s.exp.eval, false, |b| predict(&model, b, &s.device))?;
+            let value = selected_metric(&e, &self.metric);
+            let rate = logger.rate(it);
+            if let Some(tb) = logger.tensorboard() {
+                scalars(tb, it, &e)?;
+            }
+            logger.println(&record(&s.exp.run.dir, it, &e, value, rate)?);
+            metric = Some(value);
+        }
+        s.collective.barrier()?;
+        Ok(metric)
+    }
+}
+
+/// The configured model-selection metric of a validation pass (percent).
+pub fn selected_metric(e: &Evaluation, name: &str) -> f64 {
+    let o = &e.direct.overall;
+    match name {
+        "auc5" => o.auc[0],
+        "auc10" => o.auc[1],
+        "auc20" => o.auc[2],
+        "map5" => o.map[0],
+        "map10" => o.map[1],
+        "map20" => o.map[2],
+        _ => o.f1.unwrap_or(0.0),
+    }
+}
+
+fn scalars(tb: &mut Tensorboard, step: u64, e: &Evaluation) -> anyhow::Result<()> {
+    let o = &e.direct.overall;
+    for (i, th) in ["5", "10", "20"].iter().enumerate() {
+        tb.scalar(&format!("val/auc{th}"), step, o.auc[i]);
+        tb.scalar(&format!("val/map{th}"), step, o.map[i]);
+    }
+    for (name, v) in [
+        ("precision", o.precision),
+        ("recall", o.recall),
+        ("f1", o.f1),
+    ] {
+        if let Some(v) = v {
+            tb.scalar(&format!("val/{name}"), step, v);
+        }
+    }
+    tb.flush()?;
+    Ok(())
+}
+
+/// One line of `metrics.jsonl`; returns the line for the log.
+fn record(
+    run_dir: &Path,
+    step: u64,
+    e: &Evaluation,
+    metric: f64,
+    iterations_per_second: f64,
+) -> anyhow::Result<String> {
+    let o = &e.direct.overall;
+    let line = serde_json::json!({
+        "iteration": step,
+        "selected": metric,
+        "iterations_per_second": iterations_per_second,
+        "val": o,
+    });
+    let path = run_dir.join("metrics.jsonl");
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .with_context(|| format!("{}", path.display()))?;
+    writeln!(f, "{line}").with_context(|| format!("{}", path.display()))?;
+    Ok(format!(
+        "validation @ {step}: AUC@5/10/20 {:.2}/{:.2}/{:.2} | mAP@5/10/20 {:.2}/{:.2}/{:.2} | F1 {:.2}",
+        o.auc[0],
+        o.auc[1],
+        o.auc[2],
+        o.map[0],
+        o.map[1],
+        o.map[2],
+        o.f1.unwrap_or(f64::NAN)
+    ))
+}
