@@ -112,8 +112,22 @@ fn restartable(e: &anyhow::Error) -> bool {
     })
 }
 
+/// Log records on stderr, burn's and cubecl's (the `log` crate's: kernel compilation, autotune
+/// decisions and failures) included, filtered by `RUST_LOG` (default: warnings and errors).
+/// Results, tables and progress stay on stdout and stderr as before.
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .without_time()
+        .try_init();
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
+    init_logging();
     let cli = Cli::parse();
     let training = cli.command.is_none();
     let result = match cli.command {
