@@ -302,14 +302,16 @@ fn eval_pass_is_whole_pairs_in_file_order() {
 }
 
 #[test]
-fn virtual_point_cost() {
-    let pairs = common::varied_pairs(20, 3);
-    let t = Instant::now();
-    for p in &pairs {
-        std::hint::black_box(corrmoe_geometry::virtual_points(&p.essential()));
+fn virtual_points_lie_on_each_pair_s_true_epipolar_geometry() {
+    for p in &common::varied_pairs(20, 3) {
+        let e = p.essential();
+        let points = corrmoe_geometry::virtual_points(&e);
+        assert_eq!(points.len(), VIRTUAL_POINTS);
+        let e = e / e.norm();
+        for [x1, y1, x2, y2] in points {
+            let r =
+                nalgebra::Vector3::new(x2, y2, 1.0).dot(&(e * nalgebra::Vector3::new(x1, y1, 1.0)));
+            assert!(r.abs() < 1e-9, "x2' E x1 = {r:e}");
+        }
     }
-    println!(
-        "virtual_points: {:?} per pair",
-        t.elapsed() / pairs.len() as u32
-    );
 }

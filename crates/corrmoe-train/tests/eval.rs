@@ -66,7 +66,7 @@ fn opencv_all_auc() -> [f64; 3] {
 }
 
 #[test]
-fn ransac_baseline_on_the_real_fixture_matches_or_beats_opencv() {
+fn ransac_baseline_on_the_real_fixture_is_within_3_auc20_points_of_opencv() {
     let data = fixture("temple_ring-sift-2000-test.hdf5");
     let cfg = EvalConfig::default();
     let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
