@@ -222,7 +222,9 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
         // else one killed by a signal, if one shows up soon.
         let fatal = |s: &ExitStatus| s.code() == Some(EXIT_FATAL.into());
         let mut dead = vec![first];
-        let deadline = Instant::now() + Duration::from_secs(2);
+        // Seen: over 2 s between a SIGKILL and the reaping of a worker of a large heap, on 2
+        // loaded cores. The wait ends as soon as the cause shows or every worker has exited.
+        let deadline = Instant::now() + Duration::from_secs(5);
         while !dead.iter().any(|(_, s)| s.signal().is_some() || fatal(s))
             && workers.iter().any(|w| w.status.is_none())
             && Instant::now() < deadline
@@ -606,14 +608,14 @@ mod tests {
     fn a_worker_ignoring_sigterm_is_killed_after_the_grace() {
         let log = log_path("grace");
         let mut spec = sh(
-            r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 5; fi; sleep 0.5; exit 7"#,
+            r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 30; fi; sleep 0.5; exit 7"#,
         );
         spec.grace = Duration::from_millis(300);
         let start = Instant::now();
         let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
         assert_eq!(status.code(), Some(7));
         assert!(
-            start.elapsed() < Duration::from_secs(8),
+            start.elapsed() < Duration::from_secs(15),
             "{:?}",
             start.elapsed()
         );
