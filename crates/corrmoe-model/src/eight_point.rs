@@ -86,26 +86,19 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>) -> Tensor<2> {
         .swap_dims(1, 2)
         .matmul(design); // [B,9,9], tracked
 
-    let xs: Vec<f32> = x
+    // One read-back (a device sync) for the points and their weights: rows `[x1, y1, x2, y2, w]`.
+    let host: Vec<f32> = Tensor::cat(vec![x.detach(), w.clone().detach().unsqueeze_dim(2)], 2)
         .into_data()
         .convert::<f32>()
         .try_into_vec()
-        .expect("f32 coordinates");
-    let ws: Vec<f32> = w
-        .clone()
-        .detach()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec()
-        .expect("f32 weights");
+        .expect("f32 coordinates and weights");
     let mut v0s = Vec::with_capacity(b * 9);
     let mut sens = Vec::with_capacity(b * 81);
     for s in 0..b {
         let mut a64 = Mat9::zeros();
-        for i in 0..n {
-            let p = &xs[(s * n + i) * 4..(s * n + i) * 4 + 4];
+        for p in host[s * n * 5..(s + 1) * n * 5].chunks_exact(5) {
             let row = Vec9::from(design_row([p[0], p[1], p[2], p[3]].map(f64::from)));
-            a64 += row * row.transpose() * f64::from(ws[s * n + i]);
+            a64 += row * row.transpose() * f64::from(p[4]);
         }
         let (v0, m) = smallest_eigenvector(&a64);
         v0s.extend(v0.iter().map(|&v| v as f32));
