@@ -192,10 +192,11 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
     }
     drop(done_tx);
 
-    let mut failed: Option<(usize, ExitStatus)> = None;
+    // Every failed worker, in the order its exit was seen (several can be seen in one poll).
+    let mut dead: Vec<(usize, ExitStatus)> = Vec::new();
     let mut last_ok = None;
     let mut forwarded = false;
-    while failed.is_none() && workers.iter().any(|w| w.status.is_none()) {
+    while dead.is_empty() && workers.iter().any(|w| w.status.is_none()) {
         if !forwarded && spec.stop.load(Ordering::Relaxed) {
             log.note("stop requested; passing SIGTERM to the workers");
             signal(&mut workers, libc::SIGTERM);
@@ -206,25 +207,23 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
                 w.status = Some(status);
                 if status.success() {
                     last_ok = Some(status);
-                } else if failed.is_none() {
-                    failed = Some((w.rank.rank, status));
+                } else {
+                    dead.push((w.rank.rank, status));
                 }
             }
         }
-        if failed.is_none() {
+        if dead.is_empty() {
             std::thread::sleep(Duration::from_millis(25));
         }
     }
-    if let Some(first) = failed {
+    let mut failed = None;
+    if let Some(&first) = dead.first() {
         // Peers of a dead worker fail within moments (their sockets close), and the dead one may
         // be reaped after them (a killed process with a large heap takes a while to go): whichever
         // exit was polled first, the cause is a worker that stopped on a deterministic error, or
         // else one killed by a signal, if one shows up soon.
         let fatal = |s: &ExitStatus| s.code() == Some(EXIT_FATAL.into());
-        let mut dead = vec![first];
-        // Seen: over 2 s between a SIGKILL and the reaping of a worker of a large heap, on 2
-        // loaded cores. The wait ends as soon as the cause shows or every worker has exited.
-        let deadline = Instant::now() + Duration::from_secs(5);
+        let deadline = Instant::now() + Duration::from_secs(2);
         while !dead.iter().any(|(_, s)| s.signal().is_some() || fatal(s))
             && workers.iter().any(|w| w.status.is_none())
             && Instant::now() < deadline
@@ -548,6 +547,15 @@ mod tests {
     }
 
     #[test]
+    fn a_killed_worker_seen_in_the_same_poll_as_its_failing_peer_is_named_the_cause() {
+        let log = log_path("same-poll");
+        // Both end together; rank 0, the peer that lost its connection, is polled first.
+        let spec = sh(r#"sleep 0.3; if [ "$RANK" = 0 ]; then exit 1; fi; kill -9 $$"#);
+        let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
+        assert_eq!(status.signal(), Some(libc::SIGKILL), "{}", read(&log));
+    }
+
+    #[test]
     fn a_dead_worker_restarts_the_group_with_the_restart_args() {
         let log = log_path("restart");
         // Rank 1 kills itself on the first two launches; the third goes through.
@@ -608,14 +616,14 @@ mod tests {
     fn a_worker_ignoring_sigterm_is_killed_after_the_grace() {
         let log = log_path("grace");
         let mut spec = sh(
-            r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 30; fi; sleep 0.5; exit 7"#,
+            r#"if [ "$RANK" = 0 ]; then trap '' TERM; echo armed; exec sleep 5; fi; sleep 0.5; exit 7"#,
         );
         spec.grace = Duration::from_millis(300);
         let start = Instant::now();
         let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
         assert_eq!(status.code(), Some(7));
         assert!(
-            start.elapsed() < Duration::from_secs(15),
+            start.elapsed() < Duration::from_secs(8),
             "{:?}",
             start.elapsed()
         );
