@@ -222,14 +222,7 @@ impl Session {
             let saved = Experiment::from_toml_str(&ck.state.config).with_context(|| {
                 format!("{}: configuration stored in the checkpoint", path.display())
             })?;
-            let diff = model_diff(&saved.model, &exp.model);
-            if !diff.is_empty() {
-                bail!(
-                    "{}: cannot resume with a different model; changed keys: {}",
-                    path.display(),
-                    diff.join(", ")
-                );
-            }
+            same_model(&saved, exp, path)?;
             let section = ck.section("model").context("checkpoint has no model")?;
             model = load_model(model, section, path)?;
             adam = Some(match (ck.section("adam"), ck.section("optimizer")) {
@@ -381,6 +374,19 @@ fn check_replicas(s: &mut Session, logger: &StepLogger) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A resume must build the network `saved` (read from `path`) was trained with.
+fn same_model(saved: &Experiment, exp: &Experiment, path: &Path) -> anyhow::Result<()> {
+    let diff = model_diff(&saved.model, &exp.model);
+    if !diff.is_empty() {
+        bail!(
+            "{}: cannot resume with a different model; changed keys: {}",
+            path.display(),
+            diff.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// Apply a model section of a checkpoint.
 pub fn load_model(model: CorrMoe, bytes: &[u8], path: &Path) -> anyhow::Result<CorrMoe> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
@@ -417,14 +423,7 @@ fn prepare_run_dir(
             .with_context(|| format!("reading {}", cfg_path.display()))?;
         let saved =
             Experiment::from_toml_str(&text).with_context(|| format!("{}", cfg_path.display()))?;
-        let diff = model_diff(&saved.model, &exp.model);
-        if !diff.is_empty() {
-            bail!(
-                "{}: cannot resume with a different model; changed keys: {}",
-                cfg_path.display(),
-                diff.join(", ")
-            );
-        }
+        same_model(&saved, exp, &cfg_path)?;
         return Ok(());
     }
     checkpoint::write_atomic(&cfg_path, resolved.as_bytes())?;
