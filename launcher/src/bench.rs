@@ -107,7 +107,8 @@ pub fn synthetic_batch(b: usize, n: usize) -> anyhow::Result<Batch> {
     let params = SyntheticParams {
         pairs: b.max(2),
         n,
-        outlier_ratio: 0.9,
+        outlier_ratio: [0.9, 0.9],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed: 7,
     };

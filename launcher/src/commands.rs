@@ -190,9 +190,12 @@ pub struct SynthArgs {
     /// Correspondences per pair.
     #[arg(long, default_value_t = 2000)]
     pub n: usize,
-    /// Share of outliers in [0, 1).
-    #[arg(long, default_value_t = 0.55)]
-    pub outlier_ratio: f64,
+    /// Share of outliers in [0, 1], or a range `LO,HI` that each pair draws its own share from.
+    #[arg(long, value_delimiter = ',', num_args = 1..=2, default_value = "0.55")]
+    pub outlier_ratio: Vec<f64>,
+    /// Focal length over image width, a range `LO,HI` drawn per camera.
+    #[arg(long, value_delimiter = ',', num_args = 2, default_value = "0.55,1.2")]
+    pub focal_ratio: Vec<f64>,
     /// Pixel noise of the inliers (standard deviation, px).
     #[arg(long, default_value_t = 1.0)]
     pub noise_px: f64,
@@ -204,7 +207,12 @@ pub fn synth(args: &SynthArgs) -> anyhow::Result<()> {
     let params = SyntheticParams {
         pairs: args.pairs,
         n: args.n,
-        outlier_ratio: args.outlier_ratio,
+        outlier_ratio: match args.outlier_ratio[..] {
+            [r] => [r, r],
+            [lo, hi] => [lo, hi],
+            _ => anyhow::bail!("--outlier-ratio takes one value or LO,HI"),
+        },
+        focal_ratio: [args.focal_ratio[0], args.focal_ratio[1]],
         noise_px: args.noise_px,
         seed: args.seed,
     };

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt dense base profile phases torch train nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt dense base profile phases torch train pretrain nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -98,6 +98,17 @@ for stage in "$@"; do
       ls -la /tmp/qs/checkpoints | tee -a "$OUT/train.txt"
       $BIN synth --out /tmp/qs/val.hdf5 --pairs 32 --n 256 --seed 9 >/dev/null
       timeout 60 $BIN eval /tmp/qs --data /tmp/qs/val.hdf5 --device cuda 2>&1 | tee -a "$OUT/train.txt" | tail -8 ;;
+    pretrain)
+      # The shipped model's experiment on the GPU (issue 19): the launcher's SIGTERM at the time
+      # limit writes a checkpoint; then its weights, TensorBoard log and the real-pair evaluation.
+      rm -rf /tmp/pt
+      timeout ${PRETRAIN_LIMIT:-300} $BIN experiments/synthetic-pretrain.toml --device cuda \
+        --nproc-per-node 1 --set 'run.dir="/tmp/pt"' --set train.batch_size=${PRETRAIN_BATCH:-16} \
+        --set train.iterations=${PRETRAIN_ITERS:-1500} 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
+      $BIN export /tmp/pt --out "$OUT/pretrain.safetensors" 2>&1 | tail -2
+      timeout 90 $BIN eval /tmp/pt --data tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5 \
+        --device cuda --ransac --json "$OUT/pretrain_eval.json" 2>&1 | tee -a "$OUT/pretrain.txt" | tail -14
+      tar -C /tmp/pt -cf "$OUT/pretrain_tb.tar" tb config.resolved.toml ;;
     nccl-test)
       # corrmoe-dist's NCCL tests (all-reduce values checked against the host mean; 25 MiB timed),
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried

@@ -98,8 +98,12 @@ impl Default for DataConfig {
 pub struct SyntheticConfig {
     pub train_pairs: usize,
     pub val_pairs: usize,
-    /// Fraction of correspondences that are outliers.
-    pub outlier_ratio: f64,
+    /// Fraction of correspondences that are outliers: `0.55`, or `[0.5, 0.9]` for a fraction
+    /// each pair draws uniformly from that range.
+    pub outlier_ratio: OutlierRatio,
+    /// Focal length over image width `[lo, hi]`, drawn per camera: 0.55-1.2 are normal lenses,
+    /// 2.4 the telephoto view of the Middlebury temple.
+    pub focal_ratio: [f64; 2],
     /// Gaussian noise on inlier image coordinates, in pixels.
     pub noise_px: f64,
     pub seed: u64,
@@ -110,9 +114,31 @@ impl Default for SyntheticConfig {
         SyntheticConfig {
             train_pairs: 2000,
             val_pairs: 100,
-            outlier_ratio: 0.55,
+            outlier_ratio: OutlierRatio::Fixed(0.55),
+            focal_ratio: [0.55, 1.2],
             noise_px: 1.0,
             seed: 1234,
+        }
+    }
+}
+
+/// `data.synthetic.outlier_ratio`: one fraction for every pair, or a `[lo, hi]` range.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(
+    untagged,
+    expecting = "a fraction such as 0.55 or a range such as [0.5, 0.9]"
+)]
+pub enum OutlierRatio {
+    Fixed(f64),
+    Range([f64; 2]),
+}
+
+impl OutlierRatio {
+    /// `[lo, hi]`; a fixed fraction is the range of one value.
+    pub fn bounds(self) -> [f64; 2] {
+        match self {
+            OutlierRatio::Fixed(r) => [r, r],
+            OutlierRatio::Range(r) => r,
         }
     }
 }

@@ -87,7 +87,24 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
     positive("data.prefetch", d.prefetch)?;
     positive("data.synthetic.train_pairs", d.synthetic.train_pairs)?;
     positive("data.synthetic.val_pairs", d.synthetic.val_pairs)?;
-    unit("data.synthetic.outlier_ratio", d.synthetic.outlier_ratio)?;
+    let [lo, hi] = d.synthetic.outlier_ratio.bounds();
+    unit("data.synthetic.outlier_ratio", lo)?;
+    unit("data.synthetic.outlier_ratio", hi)?;
+    if lo > hi {
+        fail(
+            "data.synthetic.outlier_ratio",
+            [lo, hi],
+            "is a range [lo, hi]: lo must not exceed hi",
+        )?;
+    }
+    let [lo, hi] = d.synthetic.focal_ratio;
+    if !(lo > 0.0 && lo < hi && hi.is_finite()) {
+        fail(
+            "data.synthetic.focal_ratio",
+            [lo, hi],
+            "is a range [lo, hi] of positive numbers with lo < hi",
+        )?;
+    }
     if !(d.synthetic.noise_px.is_finite() && d.synthetic.noise_px >= 0.0) {
         fail(
             "data.synthetic.noise_px",

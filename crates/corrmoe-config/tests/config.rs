@@ -127,7 +127,7 @@ fn defaults_are_the_papers() {
     assert_eq!((e.data.n, e.data.prefetch), (2000, 4));
     let s = &e.data.synthetic;
     assert_eq!((s.train_pairs, s.val_pairs, s.seed), (2000, 100, 1234));
-    assert_eq!((s.outlier_ratio, s.noise_px), (0.55, 1.0));
+    assert_eq!((s.outlier_ratio.bounds(), s.noise_px), ([0.55, 0.55], 1.0));
     let m = &e.model;
     assert_eq!(
         (m.channels, m.clusters, m.k.clone()),
@@ -249,6 +249,19 @@ fn set_value_syntax() {
     assert_eq!(e.dist.nproc_per_node, Some(2));
     assert_eq!(e.train.lr, 0.002);
 
+    // A fraction or a range of them.
+    for (value, bounds) in [
+        ("0.7", [0.7, 0.7]),
+        ("[0.5,0.9]", [0.5, 0.9]),
+        ("1", [1.0, 1.0]),
+    ] {
+        let e = clean()
+            .set(&[format!("data.synthetic.outlier_ratio={value}")])
+            .load_str("x.toml", "")
+            .unwrap();
+        assert_eq!(e.data.synthetic.outlier_ratio.bounds(), bounds, "{value}");
+    }
+
     // run.dir follows run.name unless given.
     let e = clean()
         .set(&["run.name=foo"])
@@ -325,6 +338,10 @@ fn wrong_type_names_key_and_value() {
 
     let (e, p) = load_err("[data]\nsource = \"hdf5\"\n", &[]);
     assert_names(&e, &p, "data.source");
+
+    let (e, p) = load_err("[data.synthetic]\noutlier_ratio = \"most\"\n", &[]);
+    assert_names(&e, &p, "data.synthetic.outlier_ratio");
+    assert!(e.to_string().contains("a range such as [0.5, 0.9]"), "{e}");
 }
 
 #[test]
@@ -373,6 +390,24 @@ fn invalid_values_name_the_key() {
             "600000",
         ),
         ("[data]\ntrain = \"\"\n", &[], "data.train", "\"\""),
+        (
+            "",
+            &["data.synthetic.outlier_ratio=[0.9,0.5]"],
+            "data.synthetic.outlier_ratio",
+            "0.9",
+        ),
+        (
+            "",
+            &["data.synthetic.outlier_ratio=1.2"],
+            "data.synthetic.outlier_ratio",
+            "1.2",
+        ),
+        (
+            "",
+            &["data.synthetic.focal_ratio=[2.0,1.0]"],
+            "data.synthetic.focal_ratio",
+            "2.0",
+        ),
     ];
     for (text, set, key, value) in cases {
         let (e, p) = load_err(text, set);

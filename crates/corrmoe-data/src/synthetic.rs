@@ -28,6 +28,8 @@ pub const SCENE: &str = "synthetic";
 
 /// Share of the outliers that are uniform mismatches; the rest come in clusters.
 const UNIFORM_OUTLIER_SHARE: f64 = 0.4;
+/// Default focal length over image width: horizontal fields of view of roughly 45–90°.
+pub const FOCAL_RATIO: [f64; 2] = [0.55, 1.2];
 /// Poses tried before giving up on finding `n` points visible in both views.
 const POSE_ATTEMPTS: usize = 1000;
 
@@ -38,8 +40,12 @@ pub struct SyntheticParams {
     pub pairs: usize,
     /// Correspondences per pair.
     pub n: usize,
-    /// Fraction of planted outliers, in `[0, 1]`.
-    pub outlier_ratio: f64,
+    /// Fraction of planted outliers `[lo, hi]` within `[0, 1]`: each pair draws its own uniformly
+    /// (real pairs range from mostly inliers to almost none); `lo == hi` gives every pair the same.
+    pub outlier_ratio: [f64; 2],
+    /// Focal length over image width `[lo, hi]`, drawn per camera: 0.55–1.2 is a phone or a
+    /// normal lens (45–90° across), 2.4 a telephoto view such as the Middlebury temple's.
+    pub focal_ratio: [f64; 2],
     /// Standard deviation of the keypoint noise in pixels, both images.
     pub noise_px: f64,
     /// Seed; pair `i` depends on `(seed, i)` only.
@@ -51,7 +57,8 @@ impl Default for SyntheticParams {
         Self {
             pairs: 64,
             n: 2000,
-            outlier_ratio: 0.55,
+            outlier_ratio: [0.55, 0.55],
+            focal_ratio: FOCAL_RATIO,
             noise_px: 1.0,
             seed: 0,
         }
@@ -60,10 +67,16 @@ impl Default for SyntheticParams {
 
 impl SyntheticParams {
     fn check(&self) -> Result<()> {
-        if !(0.0..=1.0).contains(&self.outlier_ratio) {
+        let [lo, hi] = self.outlier_ratio;
+        if !((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi) && lo <= hi) {
             return Err(DataError::Config(format!(
-                "synthetic outlier_ratio {} is not in [0, 1]",
-                self.outlier_ratio
+                "synthetic outlier_ratio [{lo}, {hi}] is not a range within [0, 1]"
+            )));
+        }
+        let [lo, hi] = self.focal_ratio;
+        if !(lo > 0.0 && lo < hi && hi.is_finite()) {
+            return Err(DataError::Config(format!(
+                "synthetic focal_ratio [{lo}, {hi}] is not a range of positive numbers"
             )));
         }
         if !(self.noise_px.is_finite() && self.noise_px >= 0.0) {
@@ -95,10 +108,17 @@ pub fn generate(params: &SyntheticParams) -> Result<Vec<Pair>> {
 pub fn generate_pair(params: &SyntheticParams, index: usize) -> Result<Generated> {
     params.check()?;
     let mut rng = keyed(Purpose::Synthetic, params.seed, index as u64, 0);
-    let cam1 = Camera::sample(&mut rng);
-    let cam2 = Camera::sample(&mut rng);
+    let cam1 = Camera::sample(&mut rng, params.focal_ratio);
+    let cam2 = Camera::sample(&mut rng, params.focal_ratio);
     let depth = DepthField::sample(&mut rng);
-    let n_out = ((params.outlier_ratio * params.n as f64).round() as usize).min(params.n);
+    let [lo, hi] = params.outlier_ratio;
+    // A fixed ratio draws nothing, so its pairs are those of earlier versions.
+    let ratio = if lo < hi {
+        rng.random_range(lo..=hi)
+    } else {
+        lo
+    };
+    let n_out = ((ratio * params.n as f64).round() as usize).min(params.n);
     let n_in = params.n - n_out;
 
     let mut found = None;
@@ -194,13 +214,14 @@ struct Camera {
 }
 
 impl Camera {
-    /// Width 640–1600 px, a common aspect ratio, focal length tied to the width (horizontal
-    /// field of view roughly 45–90°) within 500–1500 px, principal point near the centre.
-    fn sample(rng: &mut ChaCha8Rng) -> Self {
+    /// Width 640–1600 px, a common aspect ratio, focal length `w * focal_ratio` (at least
+    /// 500 px, and at most 1500 px for the normal lenses of the default range), principal
+    /// point near the centre.
+    fn sample(rng: &mut ChaCha8Rng, [lo, hi]: [f64; 2]) -> Self {
         let w = rng.random_range(640.0f64..=1600.0).round();
         let aspect = [0.75, 0.5625, 2.0 / 3.0][rng.random_range(0..3)];
         let h = (w * aspect).round();
-        let f = (w * rng.random_range(0.55..1.2)).clamp(500.0, 1500.0);
+        let f = (w * rng.random_range(lo..hi)).clamp(500.0, 1500.0f64.max(hi * 640.0));
         Self {
             fx: f,
             fy: f * rng.random_range(0.995..1.005),

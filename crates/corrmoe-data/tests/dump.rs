@@ -55,7 +55,8 @@ fn sample_pairs() -> Vec<Pair> {
     let params = SyntheticParams {
         pairs: 5,
         n: 300,
-        outlier_ratio: 0.6,
+        outlier_ratio: [0.6, 0.6],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed: 11,
     };

@@ -5,7 +5,8 @@ fn params(seed: u64) -> SyntheticParams {
     SyntheticParams {
         pairs: 12,
         n: 2000,
-        outlier_ratio: 0.5,
+        outlier_ratio: [0.5, 0.5],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed,
     }
@@ -145,10 +146,44 @@ fn deterministic_from_seed() {
 }
 
 #[test]
+fn a_ratio_range_gives_each_pair_its_own_share_of_outliers() {
+    let p = SyntheticParams {
+        pairs: 24,
+        n: 500,
+        outlier_ratio: [0.5, 0.9],
+        ..params(5)
+    };
+    let shares: Vec<f64> = (0..p.pairs)
+        .map(|i| {
+            let g = generate_pair(&p, i).unwrap();
+            g.planted_outlier.iter().filter(|&&o| o).count() as f64 / p.n as f64
+        })
+        .collect();
+    assert!(shares.iter().all(|s| (0.5..=0.9).contains(s)), "{shares:?}");
+    let (min, max) = shares
+        .iter()
+        .fold((1.0f64, 0.0f64), |(a, b), &s| (a.min(s), b.max(s)));
+    assert!(
+        min < 0.6 && max > 0.8,
+        "not spread over the range: {shares:?}"
+    );
+    // A fixed ratio is the degenerate range: the pairs of a plain number stay as they were.
+    let fixed = generate_pair(&params(5), 3).unwrap();
+    assert_eq!(fixed.planted_outlier.iter().filter(|&&o| o).count(), 1000);
+}
+
+#[test]
 fn rejects_bad_parameters() {
     assert!(
         generate(&SyntheticParams {
-            outlier_ratio: 1.5,
+            outlier_ratio: [1.5, 1.5],
+            ..params(0)
+        })
+        .is_err()
+    );
+    assert!(
+        generate(&SyntheticParams {
+            outlier_ratio: [0.9, 0.5],
             ..params(0)
         })
         .is_err()
@@ -162,7 +197,7 @@ fn rejects_bad_parameters() {
     );
     let all_out = generate_pair(
         &SyntheticParams {
-            outlier_ratio: 1.0,
+            outlier_ratio: [1.0, 1.0],
             ..params(0)
         },
         0,

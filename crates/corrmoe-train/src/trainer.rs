@@ -114,7 +114,8 @@ pub fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> 
             let params = SyntheticParams {
                 pairs,
                 n: exp.data.n,
-                outlier_ratio: s.outlier_ratio,
+                outlier_ratio: s.outlier_ratio.bounds(),
+                focal_ratio: s.focal_ratio,
                 noise_px: s.noise_px,
                 seed,
             };

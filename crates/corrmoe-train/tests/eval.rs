@@ -7,6 +7,7 @@ use std::time::Instant;
 use corrmoe_config::EvalConfig;
 use corrmoe_data::{Batch, EvalPairs, Source, SyntheticParams, synthetic};
 use corrmoe_geometry::{Pose, RansacParams, essential_from_pose, estimate_pose, pose_error};
+use corrmoe_model::eight_point::weighted_eight_point;
 use corrmoe_train::eval::{Evaluation, Prediction, evaluate, ransac_baseline};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
@@ -45,7 +46,8 @@ fn synthetic_pairs(pairs: usize, n: usize, seed: u64) -> EvalPairs {
     let params = SyntheticParams {
         pairs,
         n,
-        outlier_ratio: 0.5,
+        outlier_ratio: [0.5, 0.5],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed,
     };
@@ -145,6 +147,63 @@ fn gt_essential_gives_zero_pose_error_and_perfect_labels() {
     assert_eq!(r.overall.precision, o.precision);
     assert_eq!(ev.direct.scenes.len(), 1);
     assert_eq!(ev.direct.scenes[0].scene, synthetic::SCENE);
+}
+
+/// What the network's direct path makes of perfect weights: the model's own weighted eight-point
+/// solver, with weight only on the correspondences labelled `y < threshold`, then `Ê`'s
+/// distances for all N.
+fn weights_on_labels(b: &Batch, threshold: f64) -> anyhow::Result<Prediction> {
+    use burn::prelude::{Device, Tensor, TensorData};
+    let device = Device::flex();
+    let x = Tensor::<3>::from_data(TensorData::new(b.xs.clone(), [1, b.n, 4]), &device);
+    let logits: Vec<f32> =
+        b.ys.iter()
+            .flat_map(|&y| {
+                if f64::from(y) < threshold {
+                    [8.0, 0.0]
+                } else {
+                    [-8.0, -40.0]
+                }
+            })
+            .collect();
+    let w2 = Tensor::<3>::from_data(TensorData::new(logits, [1, b.n, 2]), &device);
+    let e: Vec<f32> = weighted_eight_point(x, w2)
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    let e = Matrix3::from_row_slice(&e.iter().map(|&v| f64::from(v)).collect::<Vec<_>>());
+    Prediction::from_essential(b, &e)
+}
+
+#[test]
+fn the_direct_path_with_the_true_labels_as_weights_recovers_the_pose() {
+    // The headline pose path (no RANSAC) is only as good as the weights: with perfect ones it
+    // must give near-zero error, on realistic pairs (1 px noise, 50-90 % outliers).
+    let cfg = EvalConfig::default();
+    for (ratio, seed) in [(0.5, 21), (0.9, 22)] {
+        let params = SyntheticParams {
+            pairs: 6,
+            n: 1000,
+            outlier_ratio: [ratio, ratio],
+            focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
+            noise_px: 1.0,
+            seed,
+        };
+        let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
+        let pairs = EvalPairs::new(source, 2).unwrap();
+        let ev = evaluate(pairs, &cfg, false, |b| weights_on_labels(b, 1e-4)).unwrap();
+        for p in &ev.per_pair {
+            assert!(
+                p.direct.max() < 3.0,
+                "{ratio}: pair {}: {:?}",
+                p.index,
+                p.direct
+            );
+        }
+        let auc = ev.direct.overall.auc;
+        println!("outlier ratio {ratio}: direct AUC@5/10/20 {auc:?}");
+        assert!(auc[0] > 70.0, "{ratio}: {auc:?}");
+    }
 }
 
 #[test]
@@ -316,4 +375,26 @@ fn json_has_the_required_keys_and_is_written_atomically() {
     assert!(msg.contains(&bad.display().to_string()), "{msg}");
     let count = std::fs::read_dir(dir.path()).unwrap().count();
     assert_eq!(count, 1);
+}
+
+#[test]
+fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate_matches() {
+    // The spec's solver (no Hartley normalisation) on temple: weight on every labelled inlier
+    // (y < 1e-4, up to ~10 px off its epipolar line at f = 1520) gives AUC@5 near 10; weight on
+    // the most accurate ones only (y < 1e-6) beats OpenCV's RANSAC. So a trained head that
+    // weights by accuracy, as the essential loss teaches, can beat it too.
+    let data = fixture("temple_ring-sift-2000-test.hdf5");
+    let cfg = EvalConfig::default();
+    let auc = |threshold: f64| {
+        let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
+        let ev = evaluate(pairs, &cfg, false, |b| weights_on_labels(b, threshold)).unwrap();
+        ev.direct.overall.auc
+    };
+    let (loose, tight, opencv) = (auc(1e-4), auc(1e-6), opencv_all_auc());
+    println!("direct AUC: labels y < 1e-4 {loose:?}, y < 1e-6 {tight:?}, OpenCV {opencv:?}");
+    assert!(
+        tight[0] > opencv[0] + 10.0,
+        "{tight:?} vs OpenCV {opencv:?}"
+    );
+    assert!(loose[0] < tight[0], "{loose:?} vs {tight:?}");
 }

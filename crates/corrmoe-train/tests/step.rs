@@ -43,7 +43,8 @@ fn experts_without_tokens_are_reduced_as_zeros_in_the_same_layout() {
     let params = SyntheticParams {
         pairs: 1,
         n: 64,
-        outlier_ratio: 0.5,
+        outlier_ratio: [0.5, 0.5],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed: 1,
     };

@@ -22,7 +22,8 @@ pub fn varied_pairs(len: usize, seed: u64) -> Vec<Pair> {
     let params = SyntheticParams {
         pairs: len,
         n: 128,
-        outlier_ratio: 0.5,
+        outlier_ratio: [0.5, 0.5],
+        focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed,
     };
