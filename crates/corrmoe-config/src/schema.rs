@@ -307,7 +307,7 @@ impl Default for TrainConfig {
             ess_weight: 0.5,
             ess_start: 20_000,
             ess_margin: 0.1,
-            label_threshold: 1e-4,
+            label_threshold: corrmoe_geometry::INLIER_THRESHOLD,
             checkpoint_every: 10_000,
             keep_last: 3,
             val_every: 10_000,
@@ -337,7 +337,7 @@ impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
             pose_threshold: 3e-5,
-            inlier_threshold: 1e-4,
+            inlier_threshold: corrmoe_geometry::INLIER_THRESHOLD,
             ransac_threshold: 1e-3,
             ransac_confidence: 0.99999,
             ransac_max_iters: 10_000,

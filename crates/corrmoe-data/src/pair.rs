@@ -7,7 +7,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::error::{DataError, Result};
 
 /// `ys` below this is an inlier (OANet/CLNet `obj_geod_th`).
-pub const INLIER_THRESHOLD: f32 = 1e-4;
+pub const INLIER_THRESHOLD: f32 = corrmoe_geometry::INLIER_THRESHOLD as f32;
 
 /// One image pair: putative correspondences in normalised coordinates and the GT pose.
 #[derive(Debug, Clone, PartialEq)]

@@ -19,8 +19,8 @@ pub use distance::{sampson_distance, sym_epipolar_distance};
 pub use error::GeometryError;
 pub use essential::{decompose_essential, essential_from_pose, skew};
 pub use metrics::{
-    EvalReport, MetricsAccumulator, MetricsSummary, PrecisionRecall, SceneSummary, THRESHOLDS_DEG,
-    pose_auc, pose_map, precision_recall,
+    EvalReport, INLIER_THRESHOLD, MetricsAccumulator, MetricsSummary, PrecisionRecall,
+    SceneSummary, THRESHOLDS_DEG, pose_auc, pose_map, precision_recall,
 };
 pub use pose::{
     DEFAULT_DISTANCE_THRESHOLD, Pose, PoseError, RecoveredPose, pose_error, recover_pose,

@@ -91,13 +91,14 @@ impl PrecisionRecall {
 /// Inlier threshold on the symmetric epipolar distance for P/R/F (spec §6.4).
 pub const INLIER_THRESHOLD: f64 = 1e-4;
 
-/// P/R of one pair (spec §6.4): `pred = ŷ < 1e-4` (distance to the estimated E), `gt = y < 1e-4`
-/// (GT distance), over all N correspondences, 1e-15 in both denominators.
-pub fn precision_recall(y_hat: &[f64], y_gt: &[f64]) -> PrecisionRecall {
+/// P/R of one pair (spec §6.4): `pred = ŷ < θ` (distance to the estimated E), `gt = y < θ`
+/// (GT distance), over all N correspondences, 1e-15 in both denominators; θ is
+/// [`INLIER_THRESHOLD`] unless configured otherwise.
+pub fn precision_recall(y_hat: &[f32], y_gt: &[f32], threshold: f64) -> PrecisionRecall {
     assert_eq!(y_hat.len(), y_gt.len(), "precision_recall: length mismatch");
     let (mut tp, mut np, mut ng) = (0usize, 0usize, 0usize);
     for (&p, &g) in y_hat.iter().zip(y_gt) {
-        let (p, g) = (p < INLIER_THRESHOLD, g < INLIER_THRESHOLD);
+        let (p, g) = (f64::from(p) < threshold, f64::from(g) < threshold);
         tp += (p && g) as usize;
         np += p as usize;
         ng += g as usize;

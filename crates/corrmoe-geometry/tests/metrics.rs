@@ -1,7 +1,8 @@
 //! AUC / mAP against the OpenCV baseline file, and the P/R/F accumulator.
 
 use corrmoe_geometry::{
-    MetricsAccumulator, PrecisionRecall, THRESHOLDS_DEG, pose_auc, pose_map, precision_recall,
+    INLIER_THRESHOLD, MetricsAccumulator, PrecisionRecall, THRESHOLDS_DEG, pose_auc, pose_map,
+    precision_recall,
 };
 use serde_json::Value;
 
@@ -99,12 +100,16 @@ fn map_by_hand() {
 #[test]
 fn precision_recall_by_hand() {
     // pred = [T, F, T, F, T], gt = [T, T, F, F, T] -> tp 2 of 3 predicted, 2 of 3 true.
-    let pr = precision_recall(&[0.0, 1.0, 0.0, 1.0, 0.5e-4], &[0.0, 0.0, 1.0, 1.0, 0.0]);
+    let pr = precision_recall(
+        &[0.0, 1.0, 0.0, 1.0, 0.5e-4],
+        &[0.0, 0.0, 1.0, 1.0, 0.0],
+        INLIER_THRESHOLD,
+    );
     assert!((pr.precision - 2.0 / 3.0).abs() < 1e-12);
     assert!((pr.recall - 2.0 / 3.0).abs() < 1e-12);
     assert!((pr.f1() - 2.0 / 3.0).abs() < 1e-12);
     // Nothing predicted: P = 0 (guarded), no NaN.
-    let z = precision_recall(&[1.0, 1.0], &[0.0, 1.0]);
+    let z = precision_recall(&[1.0, 1.0], &[0.0, 1.0], INLIER_THRESHOLD);
     assert_eq!(z.precision, 0.0);
     assert_eq!(z.f1(), 0.0);
 }

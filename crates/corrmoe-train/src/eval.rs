@@ -22,7 +22,8 @@ use corrmoe_config::EvalConfig;
 use corrmoe_data::{Batch, EvalItem};
 use corrmoe_geometry::{
     MetricsAccumulator, MetricsSummary, Pose, PrecisionRecall, RansacParams, SceneSummary,
-    THRESHOLDS_DEG, estimate_essential, pose_error, recover_pose, sym_epipolar_distance,
+    THRESHOLDS_DEG, estimate_essential, pose_error, precision_recall, recover_pose,
+    sym_epipolar_distance,
 };
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -373,22 +374,6 @@ fn score_pair(
         precision: pr.precision,
         recall: pr.recall,
     })
-}
-
-/// Spec §6.4 on all N: `pred = ŷ < θ`, `gt = y < θ`, 1e-15 in both denominators. (The geometry
-/// crate's `precision_recall` fixes θ = 1e-4; here θ comes from the configuration.)
-fn precision_recall(y_hat: &[f32], ys: &[f32], threshold: f64) -> PrecisionRecall {
-    let (mut tp, mut np, mut ng) = (0usize, 0usize, 0usize);
-    for (&p, &g) in y_hat.iter().zip(ys) {
-        let (p, g) = (f64::from(p) < threshold, f64::from(g) < threshold);
-        tp += (p && g) as usize;
-        np += p as usize;
-        ng += g as usize;
-    }
-    PrecisionRecall {
-        precision: tp as f64 / (np as f64 + 1e-15),
-        recall: tp as f64 / (ng as f64 + 1e-15),
-    }
 }
 
 impl Evaluation {
