@@ -17,8 +17,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
 use corrmoe_dist::{
-    Collective, LaunchFlags, LaunchPlan, Mode, RendezvousConfig, Solo, Transport, WorkerRank,
-    plan_launch,
+    LaunchFlags, LaunchPlan, Mode, RendezvousConfig, Solo, Transport, WorkerRank, plan_launch,
 };
 use corrmoe_train::run_lock::{OWNER_VAR, RunLock};
 use corrmoe_train::trainer::{TrainOptions, TrainOutcome, train};
@@ -119,6 +118,15 @@ pub fn run(
             let _lock = (plan.workers[0].rank == 0 && env(OWNER_VAR).is_none())
                 .then(|| RunLock::acquire(&exp.run.dir))
                 .transpose()?;
+            // Where the world came from: what a user checks first when ranks do not meet.
+            if plan.workers[0].rank == 0 && env(OWNER_VAR).is_none() {
+                eprintln!(
+                    "corrmoe: world size {} from {}, store at {}",
+                    plan.world_size,
+                    plan.source,
+                    plan.master()
+                );
+            }
             // A group torchrun restarted continues from the latest checkpoint.
             let restarted = env("TORCHELASTIC_RESTART_COUNT").is_some_and(|n| n.trim() != "0");
             worker(exp, args.resume || restarted, &plan, plan.workers[0], stop).map(Some)
@@ -192,19 +200,13 @@ fn worker(
         Duration::from_secs(exp.dist.rendezvous_timeout_s),
     );
     let timeout = Duration::from_secs(exp.dist.collective_timeout_s);
-    let collective: Box<dyn Collective> = match device {
-        DeviceSpec::Cpu | DeviceSpec::Wgpu => {
-            corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?
-        }
+    let transport = match device {
         #[cfg(feature = "cuda")]
-        DeviceSpec::Cuda(device_index) => Box::new(corrmoe_dist::Nccl::connect(
-            corrmoe_dist::Rendezvous::join(rendezvous)?,
-            device_index,
-            timeout,
-        )?),
-        #[cfg(not(feature = "cuda"))]
-        DeviceSpec::Cuda(_) => corrmoe_dist::connect(rendezvous, Transport::Tcp, timeout)?,
+        DeviceSpec::Cuda(device_index) => Transport::Nccl { device_index },
+        // (without CUDA a `cuda` device fails when the model is built, with its own message)
+        _ => Transport::Tcp,
     };
+    let collective = corrmoe_dist::connect(rendezvous, transport, timeout)?;
     train(
         &exp,
         TrainOptions {

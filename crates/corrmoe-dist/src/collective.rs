@@ -76,8 +76,9 @@ pub enum Transport {
     Nccl { device_index: usize },
 }
 
-/// The collective of one worker: [`Solo`] for a world of 1 (no store, no port), otherwise the
-/// rendezvous at `config` followed by `transport`'s setup. `timeout` bounds every collective
+/// The collective of one worker: the rendezvous at `config` followed by `transport`'s setup, or
+/// [`Solo`] for a TCP world of 1 (no store, no port). NCCL meets even in a world of one, so a
+/// one-GPU run goes through the code of a multi-GPU one. `timeout` bounds every collective
 /// afterwards (`dist.collective_timeout_s`); `config.timeout` the meeting
 /// (`dist.rendezvous_timeout_s`).
 pub fn connect(
@@ -85,16 +86,15 @@ pub fn connect(
     transport: Transport,
     timeout: Duration,
 ) -> Result<Box<dyn Collective>, DistError> {
-    if config.world_size == 1 {
-        return Ok(Box::new(Solo));
-    }
-    let rdzv = Rendezvous::join(config)?;
     Ok(match transport {
-        Transport::Tcp => Box::new(TcpRing::connect(rdzv, timeout)?),
+        Transport::Tcp if config.world_size == 1 => Box::new(Solo),
+        Transport::Tcp => Box::new(TcpRing::connect(Rendezvous::join(config)?, timeout)?),
         #[cfg(feature = "cuda")]
-        Transport::Nccl { device_index } => {
-            Box::new(crate::nccl::Nccl::connect(rdzv, device_index, timeout)?)
-        }
+        Transport::Nccl { device_index } => Box::new(crate::nccl::Nccl::connect(
+            Rendezvous::join(config)?,
+            device_index,
+            timeout,
+        )?),
     })
 }
 

@@ -48,6 +48,17 @@ pub enum Source {
     Default,
 }
 
+impl std::fmt::Display for Source {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Source::Flags => "the command line",
+            Source::Torchrun => "RANK/WORLD_SIZE (torchrun)",
+            Source::Slurm => "SLURM_PROCID/SLURM_NTASKS (srun)",
+            Source::Default => "the default",
+        })
+    }
+}
+
 /// One worker's place in the world.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct WorkerRank {
