@@ -7,7 +7,7 @@ use anyhow::ensure;
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_train::checkpoint::write_atomic;
-use corrmoe_train::export::{load_trained, to_safetensors};
+use corrmoe_train::export::{load_trained, to_f16, to_safetensors};
 use corrmoe_train::inspect::param_digest;
 
 #[derive(Args)]
@@ -20,6 +20,9 @@ pub struct ExportArgs {
     /// Use the best checkpoint of a run directory instead of the latest.
     #[arg(long)]
     pub best: bool,
+    /// Store the tensors as f16: half the file, weights rounded (`eval` the result to see the cost).
+    #[arg(long)]
+    pub f16: bool,
 }
 
 pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
@@ -29,13 +32,21 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
         args.out.display()
     );
     let trained = load_trained(&args.model, args.best, &Device::flex())?;
-    let bytes = to_safetensors(&trained.model, &trained.config, trained.iteration)?;
+    let mut bytes = to_safetensors(&trained.model, &trained.config, trained.iteration)?;
+    if args.f16 {
+        bytes = to_f16(&bytes)?;
+    }
     write_atomic(&args.out, &bytes)?;
     eprintln!(
-        "wrote {} (from {}, param-digest {})",
+        "wrote {} (from {}, param-digest {}{})",
         args.out.display(),
         trained.file.display(),
-        param_digest(&trained.model)
+        param_digest(&trained.model),
+        if args.f16 {
+            " before rounding to f16"
+        } else {
+            ""
+        }
     );
     Ok(())
 }

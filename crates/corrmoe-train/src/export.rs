@@ -6,7 +6,8 @@
 //! included. Values are f32 in burn's layouts: a linear layer's `weight` is `[d_in, d_out]`
 //! (`y = x W + b`, the transpose of PyTorch's), features are channels-last. The metadata holds
 //! the resolved experiment TOML under [`CONFIG_KEY`] (the file is self-contained: it says which
-//! network to build) and the iteration under [`ITERATION_KEY`].
+//! network to build) and the iteration under [`ITERATION_KEY`]. A file may store its tensors as
+//! f16 ([`to_f16`]: half the size, for shipping); loading widens them to f32.
 //!
 //! [`param_values`]: crate::inspect::param_values
 
@@ -17,7 +18,8 @@ use burn::prelude::*;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use corrmoe_config::Experiment;
 use corrmoe_model::CorrMoe;
-use safetensors::SafeTensors;
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
 
 use crate::checkpoint;
 use crate::inspect::load_checkpoint_model;
@@ -44,6 +46,55 @@ pub fn to_safetensors(
     store
         .get_bytes()
         .map_err(|e| anyhow::anyhow!("serialising safetensors: {e}"))
+}
+
+/// The same safetensors file with every f32 tensor stored as f16 (round to nearest), metadata kept.
+pub fn to_f16(bytes: &[u8]) -> anyhow::Result<Vec<u8>> {
+    convert(bytes, Dtype::F32, Dtype::F16, |b| {
+        half::f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .to_le_bytes()
+            .to_vec()
+    })
+}
+
+/// f16 tensors widened to f32 (exactly), for the store that loads burn's f32 parameters.
+fn widen_f16(bytes: &[u8]) -> anyhow::Result<Vec<u8>> {
+    convert(bytes, Dtype::F16, Dtype::F32, |b| {
+        half::f16::from_le_bytes([b[0], b[1]])
+            .to_f32()
+            .to_le_bytes()
+            .to_vec()
+    })
+}
+
+/// Rewrites the tensors of dtype `from` element by element; the others and the metadata stay.
+fn convert(
+    bytes: &[u8],
+    from: Dtype,
+    to: Dtype,
+    element: impl Fn(&[u8]) -> Vec<u8>,
+) -> anyhow::Result<Vec<u8>> {
+    let (_, header) = SafeTensors::read_metadata(bytes).context("not a safetensors file")?;
+    let file = SafeTensors::deserialize(bytes).context("not a safetensors file")?;
+    let width = from.bitsize() / 8;
+    let tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = file
+        .tensors()
+        .into_iter()
+        .map(|(name, t)| match t.dtype() == from {
+            true => {
+                let data = t.data().chunks_exact(width).flat_map(&element).collect();
+                (name, to, t.shape().to_vec(), data)
+            }
+            false => (name, t.dtype(), t.shape().to_vec(), t.data().to_vec()),
+        })
+        .collect();
+    let views = tensors
+        .iter()
+        .map(|(name, dtype, shape, data)| {
+            Ok((name.as_str(), TensorView::new(*dtype, shape.clone(), data)?))
+        })
+        .collect::<Result<Vec<_>, safetensors::SafeTensorError>>()?;
+    Ok(safetensors::serialize(views, header.metadata().clone())?)
 }
 
 /// A model ready to run, wherever it came from.
@@ -83,6 +134,15 @@ pub fn from_safetensors(
                 .with_context(|| format!("{f}: `{ITERATION_KEY}` metadata {s:?}"))?,
         ),
         None => None,
+    };
+    let bytes = match SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{f}: not a safetensors file"))?
+        .tensors()
+        .iter()
+        .any(|(_, t)| t.dtype() == Dtype::F16)
+    {
+        true => widen_f16(&bytes).with_context(|| format!("{f}: widening f16 tensors"))?,
+        false => bytes,
     };
     let mut model = CorrMoe::new(&experiment.model, device);
     // checked here rather than by the store, for one short message naming the tensor
@@ -178,6 +238,34 @@ mod tests {
         assert_eq!(param_digest(&back.model), param_digest(&model));
         assert_eq!(back.iteration, Some(17));
         assert_eq!(back.config, config);
+    }
+
+    #[test]
+    fn an_f16_file_holds_half_the_bytes_and_loads_the_rounded_weights() {
+        let (config, model) = tiny();
+        let bytes = to_safetensors(&model, &config, Some(3)).unwrap();
+        let small = to_f16(&bytes).unwrap();
+        let file = SafeTensors::deserialize(&small).unwrap();
+        assert!(file.tensors().iter().all(|(_, t)| t.dtype() == Dtype::F16));
+        let data = |b: &[u8]| -> usize {
+            let f = SafeTensors::deserialize(b).unwrap();
+            f.tensors().iter().map(|(_, t)| t.data().len()).sum()
+        };
+        assert_eq!(2 * data(&small), data(&bytes));
+
+        let back = from_safetensors(small, Path::new("m.safetensors"), &Device::flex()).unwrap();
+        assert_eq!(
+            (back.iteration, back.config.as_str()),
+            (Some(3), config.as_str())
+        );
+        let (before, after) = (param_values(&model), param_values(&back.model));
+        assert_eq!(before.len(), after.len());
+        for ((name, _, a), (_, _, b)) in before.iter().zip(&after) {
+            for (x, y) in a.iter().zip(b) {
+                let rounded = half::f16::from_f32(*x).to_f32();
+                assert_eq!(rounded, *y, "{name}: {x} widened back as {y}");
+            }
+        }
     }
 
     #[test]
