@@ -11,6 +11,7 @@ use crate::loss::Loss;
 use crate::progress::{Progress, Step};
 use crate::tensorboard::Tensorboard;
 use crate::trainer::{Session, Stepped};
+use crate::validator::VAL_METRICS;
 
 pub struct StepLogger {
     progress: Progress,
@@ -27,7 +28,7 @@ impl StepLogger {
         let exp = &s.exp;
         let tb = if s.rank == 0 {
             let mut tb = Tensorboard::new(exp.run.dir.join("tb"))?;
-            tb.hparams(exp)?;
+            tb.hparams(exp, &VAL_METRICS.map(|(tag, _)| tag))?;
             if s.state.iteration == 0 {
                 tb.text("config", 0, &format!("```toml\n{}\n```", exp.to_toml()));
             }

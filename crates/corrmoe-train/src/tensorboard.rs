@@ -1,42 +1,39 @@
-//! TensorBoard event files: scalars, a text summary and the hyper-parameters of the run (so a
-//! sweep's members line up in TensorBoard's HParams tab).
+//! TensorBoard event files: scalars, a text summary and the hyper-parameters of the run with the
+//! metrics to compare runs by (so a sweep's members line up in TensorBoard's HParams tab).
 //!
-//! Built from `tensorboard-rs`'s pieces rather than its `SummaryWriter`: the record framing
-//! (`RecordWriter`: length, masked CRC32C of the length, data, masked CRC32C of the data) and
-//! the generated protobuf messages (`tensorboard-proto`). Its `SummaryWriter` is not used because
-//! it panics on any I/O error (inside a background thread, so a full disk would abort training),
-//! its `flush` returns before the data is written, and it has no text or hparams support.
-//! Here writes are synchronous and buffered, and logging never fails the training step: the
-//! first I/O error stops writing to the file and [`Tensorboard::flush`] reports it.
+//! The format is written here: TFRecord framing (length, masked CRC32C of the length, data,
+//! masked CRC32C of the data) of protobuf `Event`s, declared in [`proto`] with only the fields
+//! used. The TensorBoard crates that offer it panic on I/O errors (`tensorboard-rs`'s
+//! `SummaryWriter`, inside a background thread, so a full disk would abort training) and are
+//! generated with protobuf 2, which is unmaintained. Here writes are synchronous and buffered,
+//! and logging never fails the training step: the first I/O error stops writing to the file and
+//! [`Tensorboard::flush`] reports it.
 
-use std::collections::HashMap;
+use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
-use std::io::{self, BufWriter};
+use std::io::{self, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
 
 use anyhow::{Context, Result};
-use protobuf::Message;
-use protobuf::well_known_types::Value as ProtoValue;
+use prost::Message;
 use serde::Serialize;
-use tensorboard_proto::event::Event;
-use tensorboard_proto::plugin_hparams::{HParamsPluginData, SessionStartInfo};
-use tensorboard_proto::summary::{
-    Summary, Summary_Value, SummaryMetadata, SummaryMetadata_PluginData,
-};
-use tensorboard_proto::tensor::TensorProto;
-use tensorboard_proto::tensor_shape::{TensorShapeProto, TensorShapeProto_Dim};
-use tensorboard_proto::types::DataType;
-use tensorboard_rs::record_writer::RecordWriter;
 
-/// Tag of the hparams plugin's per-run record (`tensorboard.plugins.hparams.metadata`).
+use proto::{
+    DT_FLOAT, DT_STRING, Dim, Event, Experiment, HParamInfo, HParamsData, HParamsPluginData,
+    MetricInfo, MetricName, PluginData, ProtoValue, ProtoValueKind, SessionStartInfo, Summary,
+    SummaryMetadata, TensorProto, TensorShapeProto, Value, ValueKind, What,
+};
+
+/// Tags of the hparams plugin's records (`tensorboard.plugins.hparams.metadata`).
+const HPARAMS_EXPERIMENT_TAG: &str = "_hparams_/experiment";
 const HPARAMS_SESSION_START_TAG: &str = "_hparams_/session_start_info";
 
 /// One event file in a log directory (one TensorBoard "run").
 pub struct Tensorboard {
     path: PathBuf,
-    writer: RecordWriter<BufWriter<File>>,
+    writer: BufWriter<File>,
     /// First write error, until `flush` reports it.
     error: Option<io::Error>,
     /// Set by the first write error: the file may end in a partial record, so nothing more is
@@ -87,14 +84,15 @@ impl Tensorboard {
             .with_context(|| format!("creating the TensorBoard event file {}", path.display()))?;
         let mut tb = Self {
             path,
-            writer: RecordWriter::new(BufWriter::new(file)),
+            writer: BufWriter::new(file),
             error: None,
             failed: false,
         };
-        let mut event = Event::new();
-        event.set_wall_time(wall);
-        event.set_file_version("brain.Event:2".into());
-        tb.write(&event);
+        tb.write(&Event {
+            wall_time: wall,
+            step: 0,
+            what: Some(What::FileVersion("brain.Event:2".into())),
+        });
         tb.flush()?;
         Ok(tb)
     }
@@ -106,64 +104,102 @@ impl Tensorboard {
 
     /// Logs a scalar (stored as TensorBoard's 32-bit `simple_value`).
     pub fn scalar(&mut self, tag: &str, step: u64, value: f64) {
-        let mut v = Summary_Value::new();
-        v.set_tag(tag.into());
-        v.set_simple_value(value as f32);
-        self.summary(step, v);
+        self.summary(
+            step,
+            Value {
+                tag: tag.into(),
+                metadata: None,
+                value: Some(ValueKind::SimpleValue(value as f32)),
+            },
+        );
     }
 
     /// Logs a text summary (the Text tab renders it as Markdown: wrap a configuration file in
     /// a fenced code block to keep its layout), e.g. the resolved configuration at step 0.
     pub fn text(&mut self, tag: &str, step: u64, text: &str) {
-        let mut tensor = TensorProto::new();
-        tensor.set_dtype(DataType::DT_STRING);
-        let mut dim = TensorShapeProto_Dim::new();
-        dim.set_size(1);
-        let mut shape = TensorShapeProto::new();
-        shape.mut_dim().push(dim);
-        tensor.set_tensor_shape(shape);
-        tensor.mut_string_val().push(text.as_bytes().to_vec());
-        let mut v = Summary_Value::new();
-        v.set_tag(tag.into());
-        // Empty content = TextPluginData { version: 0 }.
-        v.set_metadata(plugin_metadata("text", Vec::new()));
-        v.set_tensor(tensor);
-        self.summary(step, v);
+        let tensor = TensorProto {
+            dtype: DT_STRING,
+            tensor_shape: Some(TensorShapeProto {
+                dim: vec![Dim { size: 1 }],
+            }),
+            string_val: vec![text.as_bytes().to_vec()],
+        };
+        self.summary(
+            step,
+            Value {
+                tag: tag.into(),
+                // Empty content = TextPluginData { version: 0 }.
+                metadata: Some(plugin_metadata("text", Vec::new())),
+                value: Some(ValueKind::Tensor(tensor)),
+            },
+        );
     }
 
-    /// Records the run's hyper-parameters for the HParams tab: `config` (any serialisable
-    /// value, e.g. the whole experiment) is flattened to dotted keys (`model.experts`,
-    /// `train.lr`, …); numbers, strings and booleans are kept as such, lists become their JSON
-    /// text, nulls are left out. Written as the hparams plugin's session-start record; with no
-    /// experiment record TensorBoard builds the table from all runs' records, taking the runs'
-    /// scalars as the metrics, so every member of a sweep shows as one row.
-    pub fn hparams(&mut self, config: &impl Serialize) -> Result<()> {
+    /// Records the run's hyper-parameters and the scalar tags to compare runs by, for the
+    /// HParams tab. `config` (any serialisable value, e.g. the whole experiment) is flattened to
+    /// dotted keys (`model.experts`, `train.lr`, …); numbers, strings and booleans are kept as
+    /// such, lists become their JSON text, nulls are left out.
+    ///
+    /// Written as the hparams plugin's two records, as `hparams_config_pb` and `hparams_pb` of
+    /// TensorBoard's `summary_v2` write them: the experiment (the hparams' names and types and
+    /// `metrics` as the columns; without it TensorBoard takes every scalar of every run, per-expert
+    /// usage included, as a metric) and the session start (this run's values). TensorBoard shows
+    /// the experiment of any one run, so every member of a sweep writes the same one. With an
+    /// experiment record TensorBoard no longer works out which hparams differ between runs.
+    pub fn hparams(&mut self, config: &impl Serialize, metrics: &[&str]) -> Result<()> {
         let value = serde_json::to_value(config).context("serialising the hyper-parameters")?;
         let mut flat = Vec::new();
         flatten(String::new(), &value, &mut flat);
-        let mut hparams = HashMap::new();
+        let mut hparams = BTreeMap::new();
         for (key, v) in flat {
-            let mut pv = ProtoValue::new();
-            match v {
-                serde_json::Value::Bool(b) => pv.set_bool_value(*b),
-                serde_json::Value::Number(n) => pv.set_number_value(n.as_f64().unwrap_or(f64::NAN)),
-                serde_json::Value::String(s) => pv.set_string_value(s.clone()),
-                other => pv.set_string_value(other.to_string()),
-            }
-            hparams.insert(if key.is_empty() { "value".into() } else { key }, pv);
+            let kind = match v {
+                serde_json::Value::Bool(b) => ProtoValueKind::Bool(*b),
+                serde_json::Value::Number(n) => {
+                    ProtoValueKind::Number(n.as_f64().unwrap_or(f64::NAN))
+                }
+                serde_json::Value::String(s) => ProtoValueKind::String(s.clone()),
+                other => ProtoValueKind::String(other.to_string()),
+            };
+            let name = if key.is_empty() { "value".into() } else { key };
+            hparams.insert(name, ProtoValue { kind: Some(kind) });
         }
-        let mut start = SessionStartInfo::new();
-        start.set_hparams(hparams);
-        start.set_start_time_secs(now());
-        let mut data = HParamsPluginData::new();
-        data.set_session_start_info(start);
-        let content = data
-            .write_to_bytes()
-            .context("encoding the hparams record")?;
-        let mut v = Summary_Value::new();
-        v.set_tag(HPARAMS_SESSION_START_TAG.into());
-        v.set_metadata(plugin_metadata("hparams", content));
-        self.summary(0, v);
+        let hparam_infos = hparams
+            .iter()
+            .map(|(name, v)| HParamInfo {
+                name: name.clone(),
+                data_type: match v.kind {
+                    Some(ProtoValueKind::Bool(_)) => proto::DATA_TYPE_BOOL,
+                    Some(ProtoValueKind::Number(_)) => proto::DATA_TYPE_FLOAT64,
+                    _ => proto::DATA_TYPE_STRING,
+                },
+            })
+            .collect();
+        let metric_infos = metrics
+            .iter()
+            .map(|tag| MetricInfo {
+                // The group is the metric's run relative to this one: the same run.
+                name: Some(MetricName {
+                    group: String::new(),
+                    tag: (*tag).into(),
+                }),
+            })
+            .collect();
+        let time = now();
+        self.hparams_record(
+            HPARAMS_EXPERIMENT_TAG,
+            HParamsData::Experiment(Experiment {
+                time_created_secs: time,
+                hparam_infos,
+                metric_infos,
+            }),
+        );
+        self.hparams_record(
+            HPARAMS_SESSION_START_TAG,
+            HParamsData::SessionStartInfo(SessionStartInfo {
+                hparams,
+                start_time_secs: time,
+            }),
+        );
         Ok(())
     }
 
@@ -188,25 +224,44 @@ impl Tensorboard {
             .with_context(|| format!("writing the TensorBoard event file {}", self.path.display()))
     }
 
-    fn summary(&mut self, step: u64, value: Summary_Value) {
-        let mut summary = Summary::new();
-        summary.mut_value().push(value);
-        let mut event = Event::new();
-        event.set_wall_time(now());
-        event.set_step(step as i64);
-        event.set_summary(summary);
-        self.write(&event);
+    /// An hparams plugin record at step 0. TensorBoard reads these as tensor time series, so
+    /// the value carries an empty float tensor, as `summary_v2` writes it.
+    fn hparams_record(&mut self, tag: &str, data: HParamsData) {
+        let content = HParamsPluginData {
+            version: 0,
+            data: Some(data),
+        }
+        .encode_to_vec();
+        let empty = TensorProto {
+            dtype: DT_FLOAT,
+            tensor_shape: Some(TensorShapeProto {
+                dim: vec![Dim { size: 0 }],
+            }),
+            string_val: Vec::new(),
+        };
+        self.summary(
+            0,
+            Value {
+                tag: tag.into(),
+                metadata: Some(plugin_metadata("hparams", content)),
+                value: Some(ValueKind::Tensor(empty)),
+            },
+        );
+    }
+
+    fn summary(&mut self, step: u64, value: Value) {
+        self.write(&Event {
+            wall_time: now(),
+            step: step as i64,
+            what: Some(What::Summary(Summary { value: vec![value] })),
+        });
     }
 
     fn write(&mut self, event: &Event) {
         if self.failed {
             return;
         }
-        let result = event
-            .write_to_bytes()
-            .map_err(io::Error::other)
-            .and_then(|bytes| self.writer.write(&bytes));
-        if let Err(e) = result {
+        if let Err(e) = write_record(&mut self.writer, &event.encode_to_vec()) {
             self.error = Some(e);
             self.failed = true;
         }
@@ -222,13 +277,30 @@ impl Drop for Tensorboard {
     }
 }
 
+/// One TFRecord: length, masked CRC32C of the length, data, masked CRC32C of the data.
+fn write_record(w: &mut impl Write, data: &[u8]) -> io::Result<()> {
+    let len = (data.len() as u64).to_le_bytes();
+    w.write_all(&len)?;
+    w.write_all(&masked_crc(&len).to_le_bytes())?;
+    w.write_all(data)?;
+    w.write_all(&masked_crc(data).to_le_bytes())
+}
+
+/// TFRecord's CRC32C, rotated and offset (TensorFlow masks CRCs stored alongside data that may
+/// itself contain CRCs).
+fn masked_crc(data: &[u8]) -> u32 {
+    crc32c::crc32c(data)
+        .rotate_right(15)
+        .wrapping_add(0xa282_ead8)
+}
+
 fn plugin_metadata(plugin: &str, content: Vec<u8>) -> SummaryMetadata {
-    let mut data = SummaryMetadata_PluginData::new();
-    data.set_plugin_name(plugin.into());
-    data.set_content(content);
-    let mut meta = SummaryMetadata::new();
-    meta.set_plugin_data(data);
-    meta
+    SummaryMetadata {
+        plugin_data: Some(PluginData {
+            plugin_name: plugin.into(),
+            content,
+        }),
+    }
 }
 
 /// Leaves of a JSON value with dotted paths; nulls dropped.
@@ -250,5 +322,179 @@ fn flatten<'a>(
         }
         serde_json::Value::Null => {}
         leaf => out.push((prefix, leaf)),
+    }
+}
+
+/// TensorBoard's protobuf messages, with only the fields written here. Names and field numbers
+/// are those of tensorboard/compat/proto/{event,summary,tensor,tensor_shape,types}.proto,
+/// tensorboard/plugins/hparams/{api,plugin_data}.proto and google/protobuf/struct.proto.
+mod proto {
+    use std::collections::BTreeMap;
+
+    /// `tensorflow.DataType`.
+    pub const DT_FLOAT: i32 = 1;
+    pub const DT_STRING: i32 = 7;
+    /// `tensorboard.hparams.DataType`.
+    pub const DATA_TYPE_STRING: i32 = 1;
+    pub const DATA_TYPE_BOOL: i32 = 2;
+    pub const DATA_TYPE_FLOAT64: i32 = 3;
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Event {
+        #[prost(double, tag = "1")]
+        pub wall_time: f64,
+        #[prost(int64, tag = "2")]
+        pub step: i64,
+        #[prost(oneof = "What", tags = "3, 5")]
+        pub what: Option<What>,
+    }
+
+    /// `Event.what`.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum What {
+        #[prost(string, tag = "3")]
+        FileVersion(String),
+        #[prost(message, tag = "5")]
+        Summary(Summary),
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Summary {
+        #[prost(message, repeated, tag = "1")]
+        pub value: Vec<Value>,
+    }
+
+    /// `Summary.Value`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Value {
+        #[prost(string, tag = "1")]
+        pub tag: String,
+        #[prost(message, optional, tag = "9")]
+        pub metadata: Option<SummaryMetadata>,
+        #[prost(oneof = "ValueKind", tags = "2, 8")]
+        pub value: Option<ValueKind>,
+    }
+
+    /// `Summary.Value.value`.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum ValueKind {
+        #[prost(float, tag = "2")]
+        SimpleValue(f32),
+        #[prost(message, tag = "8")]
+        Tensor(TensorProto),
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct SummaryMetadata {
+        #[prost(message, optional, tag = "1")]
+        pub plugin_data: Option<PluginData>,
+    }
+
+    /// `SummaryMetadata.PluginData`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct PluginData {
+        #[prost(string, tag = "1")]
+        pub plugin_name: String,
+        #[prost(bytes = "vec", tag = "2")]
+        pub content: Vec<u8>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorProto {
+        #[prost(int32, tag = "1")]
+        pub dtype: i32,
+        #[prost(message, optional, tag = "2")]
+        pub tensor_shape: Option<TensorShapeProto>,
+        #[prost(bytes = "vec", repeated, tag = "8")]
+        pub string_val: Vec<Vec<u8>>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorShapeProto {
+        #[prost(message, repeated, tag = "2")]
+        pub dim: Vec<Dim>,
+    }
+
+    /// `TensorShapeProto.Dim`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Dim {
+        #[prost(int64, tag = "1")]
+        pub size: i64,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct HParamsPluginData {
+        #[prost(int32, tag = "1")]
+        pub version: i32,
+        #[prost(oneof = "HParamsData", tags = "2, 3")]
+        pub data: Option<HParamsData>,
+    }
+
+    /// `HParamsPluginData.data`.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum HParamsData {
+        #[prost(message, tag = "2")]
+        Experiment(Experiment),
+        #[prost(message, tag = "3")]
+        SessionStartInfo(SessionStartInfo),
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Experiment {
+        #[prost(double, tag = "3")]
+        pub time_created_secs: f64,
+        #[prost(message, repeated, tag = "4")]
+        pub hparam_infos: Vec<HParamInfo>,
+        #[prost(message, repeated, tag = "5")]
+        pub metric_infos: Vec<MetricInfo>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct HParamInfo {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        /// `type`.
+        #[prost(int32, tag = "4")]
+        pub data_type: i32,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct MetricInfo {
+        #[prost(message, optional, tag = "1")]
+        pub name: Option<MetricName>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct MetricName {
+        #[prost(string, tag = "1")]
+        pub group: String,
+        #[prost(string, tag = "2")]
+        pub tag: String,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct SessionStartInfo {
+        #[prost(btree_map = "string, message", tag = "1")]
+        pub hparams: BTreeMap<String, ProtoValue>,
+        #[prost(double, tag = "5")]
+        pub start_time_secs: f64,
+    }
+
+    /// `google.protobuf.Value`.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct ProtoValue {
+        #[prost(oneof = "ProtoValueKind", tags = "2, 3, 4")]
+        pub kind: Option<ProtoValueKind>,
+    }
+
+    /// `google.protobuf.Value.kind`.
+    #[derive(Clone, PartialEq, prost::Oneof)]
+    pub enum ProtoValueKind {
+        #[prost(double, tag = "2")]
+        Number(f64),
+        #[prost(string, tag = "3")]
+        String(String),
+        #[prost(bool, tag = "4")]
+        Bool(bool),
     }
 }

@@ -9,6 +9,7 @@ use anyhow::Context;
 use burn::module::Module;
 use corrmoe_config::{Experiment, Split};
 use corrmoe_data::{EvalPairs, Source};
+use corrmoe_geometry::MetricsSummary;
 
 use crate::eval::{Evaluation, evaluate};
 use crate::logger::StepLogger;
@@ -80,19 +81,27 @@ pub fn selected_metric(e: &Evaluation, name: &str) -> f64 {
     }
 }
 
+/// The validation metrics logged to TensorBoard, by tag (precision, recall and F1 only when some
+/// validation pair carried them); also the metrics of the HParams tab (`StepLogger::new`).
+pub const VAL_METRICS: [(&str, ValMetric); 9] = [
+    ("val/auc5", |o| Some(o.auc[0])),
+    ("val/map5", |o| Some(o.map[0])),
+    ("val/auc10", |o| Some(o.auc[1])),
+    ("val/map10", |o| Some(o.map[1])),
+    ("val/auc20", |o| Some(o.auc[2])),
+    ("val/map20", |o| Some(o.map[2])),
+    ("val/precision", |o| o.precision),
+    ("val/recall", |o| o.recall),
+    ("val/f1", |o| o.f1),
+];
+
+/// A metric's value in a validation pass.
+pub type ValMetric = fn(&MetricsSummary) -> Option<f64>;
+
 fn scalars(tb: &mut Tensorboard, step: u64, e: &Evaluation) -> anyhow::Result<()> {
-    let o = &e.direct.overall;
-    for (i, th) in ["5", "10", "20"].iter().enumerate() {
-        tb.scalar(&format!("val/auc{th}"), step, o.auc[i]);
-        tb.scalar(&format!("val/map{th}"), step, o.map[i]);
-    }
-    for (name, v) in [
-        ("precision", o.precision),
-        ("recall", o.recall),
-        ("f1", o.f1),
-    ] {
-        if let Some(v) = v {
-            tb.scalar(&format!("val/{name}"), step, v);
+    for (tag, metric) in VAL_METRICS {
+        if let Some(v) = metric(&e.direct.overall) {
+            tb.scalar(tag, step, v);
         }
     }
     tb.flush()?;

@@ -1,10 +1,12 @@
 //! Reads the event files back with an independent TFRecord reader (both CRCs checked with a
-//! bit-by-bit CRC32C written here) and a minimal protobuf decoder of TensorBoard's
-//! Event / Summary / Value messages (field numbers from event.proto / summary.proto).
+//! bit-by-bit CRC32C written here) and a minimal protobuf decoder, which the tests walk through
+//! TensorBoard's messages by field number (event.proto, summary.proto, tensor.proto and the
+//! hparams plugin's api.proto / plugin_data.proto).
 
 use std::path::Path;
 
 use corrmoe_train::tensorboard::Tensorboard;
+use corrmoe_train::validator::VAL_METRICS;
 
 /// CRC32C (Castagnoli, reflected polynomial 0x82F63B78), one bit at a time.
 fn crc32c(data: &[u8]) -> u32 {
@@ -167,6 +169,35 @@ fn events(dir: &Path) -> Vec<Event> {
         .collect()
 }
 
+/// The one summary value tagged `tag`, with its event's step.
+fn value<'a>(events: &'a [Event], tag: &str) -> (i64, &'a [(u64, Wire)]) {
+    let found: Vec<_> = events
+        .iter()
+        .flat_map(|e| e.values.iter().map(move |v| (e.step, v.as_slice())))
+        .filter(|(_, v)| string(v, 1) == tag)
+        .collect();
+    assert_eq!(found.len(), 1, "values tagged {tag}");
+    found[0]
+}
+
+/// The plugin name and content of a value's metadata.
+fn plugin_data(value: &[(u64, Wire)]) -> (String, Vec<u8>) {
+    let plugin = fields(&bytes(&fields(&bytes(value, 9)), 1));
+    let content = field(&plugin, 2).map_or(Vec::new(), |_| bytes(&plugin, 2));
+    (string(&plugin, 1), content)
+}
+
+/// Every value of repeated field `n`, each decoded as a message.
+fn messages(msg: &[(u64, Wire)], n: u64) -> Vec<Vec<(u64, Wire)>> {
+    msg.iter()
+        .filter(|(k, _)| *k == n)
+        .map(|(_, v)| match v {
+            Wire::Bytes(b) => fields(b),
+            other => panic!("field {n}: {other:?}"),
+        })
+        .collect()
+}
+
 fn scalars(events: &[Event]) -> Vec<(String, i64, f32)> {
     events
         .iter()
@@ -247,32 +278,24 @@ fn text_and_hparams_summaries_carry_their_plugin_data() {
             sizes: vec![2000, 1000],
         },
     };
-    tb.hparams(&config).unwrap();
+    tb.hparams(&config, &["val/auc5"]).unwrap();
     tb.text("config", 0, "```toml\n[model]\nexperts = 3\n```");
     tb.scalar("train/loss", 1, 0.5);
     tb.flush().unwrap();
     let evs = events(dir.path());
-    assert_eq!(evs.len(), 4);
+    // Version, experiment, session start, text, scalar.
+    assert_eq!(evs.len(), 5);
 
     // hparams: Value{tag, metadata{plugin_data{plugin_name "hparams", content}}}.
-    let v = &evs[1].values[0];
-    assert_eq!(string(v, 1), "_hparams_/session_start_info");
-    let meta = fields(&bytes(v, 9));
-    let plugin = fields(&bytes(&meta, 1));
-    assert_eq!(string(&plugin, 1), "hparams");
+    let (step, v) = value(&evs, "_hparams_/session_start_info");
+    assert_eq!(step, 0);
+    let (plugin, content) = plugin_data(v);
+    assert_eq!(plugin, "hparams");
     // HParamsPluginData{session_start_info = 3 {hparams = 1: map<string, google.protobuf.Value>}}.
-    let data = fields(&bytes(&plugin, 2));
-    let start = fields(&bytes(&data, 3));
-    let mut hp: Vec<(String, Vec<(u64, Wire)>)> = start
+    let start = fields(&bytes(&fields(&content), 3));
+    let mut hp: Vec<(String, Vec<(u64, Wire)>)> = messages(&start, 1)
         .iter()
-        .filter(|(k, _)| *k == 1)
-        .map(|(_, e)| match e {
-            Wire::Bytes(b) => {
-                let entry = fields(b);
-                (string(&entry, 1), fields(&bytes(&entry, 2)))
-            }
-            other => panic!("{other:?}"),
-        })
+        .map(|entry| (string(entry, 1), fields(&bytes(entry, 2))))
         .collect();
     hp.sort_by(|a, b| a.0.cmp(&b.0));
     let keys: Vec<&str> = hp.iter().map(|(k, _)| k.as_str()).collect();
@@ -297,10 +320,8 @@ fn text_and_hparams_summaries_carry_their_plugin_data() {
     assert_eq!(string(&hp[4].1, 3), "[2000,1000]");
 
     // text: plugin "text", tensor{dtype DT_STRING = 7, shape [1], string_val}.
-    let v = &evs[2].values[0];
-    assert_eq!(string(v, 1), "config");
-    let plugin = fields(&bytes(&fields(&bytes(v, 9)), 1));
-    assert_eq!(string(&plugin, 1), "text");
+    let (_, v) = value(&evs, "config");
+    assert_eq!(plugin_data(v).0, "text");
     let tensor = fields(&bytes(v, 8));
     assert!(matches!(field(&tensor, 1), Some(Wire::Varint(7))));
     let dim = fields(&bytes(&fields(&bytes(&tensor, 2)), 2));
@@ -308,6 +329,92 @@ fn text_and_hparams_summaries_carry_their_plugin_data() {
     assert_eq!(string(&tensor, 8), "```toml\n[model]\nexperts = 3\n```");
 
     assert_eq!(scalars(&evs), [("train/loss".to_string(), 1, 0.5)]);
+}
+
+#[test]
+fn hparams_experiment_lists_the_validation_metrics_only() {
+    #[derive(serde::Serialize)]
+    struct Config {
+        lr: f64,
+        gate: String,
+        fused: bool,
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut tb = Tensorboard::new(dir.path()).unwrap();
+    let config = Config {
+        lr: 1e-3,
+        gate: "top1".into(),
+        fused: false,
+    };
+    tb.hparams(&config, &VAL_METRICS.map(|(tag, _)| tag))
+        .unwrap();
+    tb.scalar("train/loss", 1, 0.5);
+    tb.scalar("experts/stage1_layer0_expert0", 1, 0.25);
+    tb.scalar("val/auc5", 1, 12.5);
+    tb.flush().unwrap();
+    let evs = events(dir.path());
+
+    // Value{tag "_hparams_/experiment", metadata{plugin "hparams"}, tensor: empty DT_FLOAT = 1}.
+    let (step, v) = value(&evs, "_hparams_/experiment");
+    assert_eq!(step, 0);
+    let (plugin, content) = plugin_data(v);
+    assert_eq!(plugin, "hparams");
+    let tensor = fields(&bytes(v, 8));
+    assert!(matches!(field(&tensor, 1), Some(Wire::Varint(1))));
+    // HParamsPluginData{version = 1 (0, so absent), experiment = 2}.
+    let data = fields(&content);
+    assert!(field(&data, 1).is_none());
+    let experiment = fields(&bytes(&data, 2));
+
+    // Experiment.metric_infos = 5: MetricInfo{name = 1: MetricName{group = 1, tag = 2}}, the
+    // group (the run, relative to this one) empty.
+    let metrics: Vec<String> = messages(&experiment, 5)
+        .iter()
+        .map(|info| {
+            let name = fields(&bytes(info, 1));
+            assert!(field(&name, 1).is_none(), "group: {name:?}");
+            string(&name, 2)
+        })
+        .collect();
+    assert_eq!(
+        metrics,
+        [
+            "val/auc5",
+            "val/map5",
+            "val/auc10",
+            "val/map10",
+            "val/auc20",
+            "val/map20",
+            "val/precision",
+            "val/recall",
+            "val/f1"
+        ]
+    );
+
+    // Experiment.hparam_infos = 4: HParamInfo{name = 1, type = 4}, the session start's keys
+    // with DATA_TYPE_BOOL = 2 / FLOAT64 = 3 / STRING = 1.
+    let hparams: Vec<(String, u64)> = messages(&experiment, 4)
+        .iter()
+        .map(|info| match field(info, 4) {
+            Some(Wire::Varint(t)) => (string(info, 1), *t),
+            other => panic!("type: {other:?}"),
+        })
+        .collect();
+    assert_eq!(
+        hparams,
+        [
+            ("fused".to_string(), 2),
+            ("gate".to_string(), 1),
+            ("lr".to_string(), 3)
+        ]
+    );
+    let (_, start) = value(&evs, "_hparams_/session_start_info");
+    let start = fields(&bytes(&fields(&plugin_data(start).1), 3));
+    let keys: Vec<String> = messages(&start, 1)
+        .iter()
+        .map(|entry| string(entry, 1))
+        .collect();
+    assert_eq!(keys, ["fused", "gate", "lr"]);
 }
 
 #[test]
