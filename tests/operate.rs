@@ -116,6 +116,33 @@ fn experts_that_get_no_token_on_one_rank_only_still_reduce_alike() {
 }
 
 #[test]
+fn a_validation_pass_longer_than_the_collective_timeout_is_no_failure() {
+    // Validation (about 10 s here) outlasts `dist.collective_timeout_s` (4 s), as a first pass on
+    // a GPU, compiling its kernels, can: a rank that waited for rank 0's pass would time out.
+    // The ranks' passes end within a fraction of that of each other.
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "val", 6, "");
+    let text = ok(&launch(
+        &[
+            exp.to_str().unwrap(),
+            "--nproc-per-node",
+            "2",
+            "--set",
+            "data.synthetic.val_pairs=4000",
+            "--set",
+            "dist.collective_timeout_s=4",
+            "--set",
+            "dist.max_restarts=0",
+        ],
+        tmp.path(),
+    ));
+    let validated = tmp.path().join("val/metrics.jsonl");
+    let records = std::fs::read_to_string(&validated).unwrap_or_default();
+    assert_eq!(records.lines().count(), 1, "{text}\n{records}");
+    assert!(!text.contains("restart"), "{text}");
+}
+
+#[test]
 fn a_worker_error_that_a_restart_would_repeat_stops_the_group_at_once() {
     let tmp = tempfile::tempdir().unwrap();
     let exp = tiny(tmp.path(), "fatal", 4, "");

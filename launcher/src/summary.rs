@@ -85,7 +85,7 @@ pub fn run(dir: &Path) -> anyhow::Result<()> {
         let metric = std::fs::read_to_string(entry.run_dir.join("config.resolved.toml"))
             .ok()
             .and_then(|t| corrmoe_config::Experiment::from_toml_str(&t).ok())
-            .map_or("selected".into(), |e| e.train.select_metric);
+            .map_or("selected".into(), |e| e.train.select_metric.to_string());
         let best = records
             .iter()
             .filter_map(|v| Some((v["selected"].as_f64()?, v["iteration"].as_u64()?)))

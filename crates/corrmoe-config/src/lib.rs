@@ -19,7 +19,7 @@ pub use error::ConfigError;
 pub use load::{ENV_PREFIX, Loader};
 pub use schema::{
     DataConfig, DataSource, Dispatch, DistConfig, EvalConfig, Experiment, Gate, ModelConfig,
-    OutlierRatio, PmixConfig, RunConfig, SELECT_METRICS, SweepConfig, SyntheticConfig, TrainConfig,
+    OutlierRatio, PmixConfig, RunConfig, SelectMetric, SweepConfig, SyntheticConfig, TrainConfig,
 };
 pub use sweep::SweepMember;
 pub use validate::Split;

@@ -255,8 +255,33 @@ impl Default for PmixConfig {
     }
 }
 
-/// Metrics that may select the best checkpoint (spec §6).
-pub const SELECT_METRICS: &[&str] = &["auc5", "auc10", "auc20", "map5", "map10", "map20", "f1"];
+/// The validation metric that selects the best checkpoint (spec §6): pose AUC or OANet mAP of the
+/// direct path at 5/10/20 degrees, or F.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SelectMetric {
+    Auc5,
+    Auc10,
+    Auc20,
+    Map5,
+    Map10,
+    Map20,
+    F1,
+}
+
+impl std::fmt::Display for SelectMetric {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            SelectMetric::Auc5 => "auc5",
+            SelectMetric::Auc10 => "auc10",
+            SelectMetric::Auc20 => "auc20",
+            SelectMetric::Map5 => "map5",
+            SelectMetric::Map10 => "map10",
+            SelectMetric::Map20 => "map20",
+            SelectMetric::F1 => "f1",
+        })
+    }
+}
 
 /// Optimisation and bookkeeping (spec §5).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -283,8 +308,7 @@ pub struct TrainConfig {
     /// Periodic checkpoints kept (the best one is kept besides).
     pub keep_last: usize,
     pub val_every: u64,
-    /// One of [`SELECT_METRICS`].
-    pub select_metric: String,
+    pub select_metric: SelectMetric,
     /// Stop at this step while keeping the schedules of `iterations` (short or split runs).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stop_after: Option<u64>,
@@ -311,7 +335,7 @@ impl Default for TrainConfig {
             checkpoint_every: 10_000,
             keep_last: 3,
             val_every: 10_000,
-            select_metric: "auc5".into(),
+            select_metric: SelectMetric::Auc5,
             stop_after: None,
             seed: 0,
             log_every: 100,

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use crate::error::{ConfigError, IN_MEMORY};
-use crate::schema::{DataConfig, DataSource, Experiment, SELECT_METRICS};
+use crate::schema::{DataConfig, DataSource, Experiment};
 
 /// A failed check: the dotted key, its value as written, and why it is wrong.
 pub(crate) struct Problem {
@@ -235,13 +235,6 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
     positive("train.keep_last", t.keep_last)?;
     positive("train.val_every", t.val_every)?;
     positive("train.log_every", t.log_every)?;
-    if !SELECT_METRICS.contains(&t.select_metric.as_str()) {
-        fail(
-            "train.select_metric",
-            &t.select_metric,
-            format!("must be one of: {}", SELECT_METRICS.join(", ")),
-        )?;
-    }
     if let Some(s) = t.stop_after
         && (s == 0 || s > t.iterations)
     {

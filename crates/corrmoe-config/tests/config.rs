@@ -162,7 +162,7 @@ fn defaults_are_the_papers() {
         (t.checkpoint_every, t.keep_last, t.val_every),
         (10_000, 3, 10_000)
     );
-    assert_eq!(t.select_metric, "auc5");
+    assert_eq!(t.select_metric, corrmoe_config::SelectMetric::Auc5);
     assert_eq!(
         (t.stop_after, t.seed, t.log_every, t.deterministic),
         (None, 0, 100, false)
@@ -750,4 +750,26 @@ fn member_round_trips_through_its_resolved_file() {
         let p = write(&dir, "resolved.toml", &exp.to_toml());
         assert_eq!(clean().load(&p).unwrap(), exp);
     }
+}
+
+#[test]
+fn select_metric_is_one_of_the_named_metrics_and_prints_as_written() {
+    use corrmoe_config::SelectMetric;
+    for (name, metric) in [
+        ("auc10", SelectMetric::Auc10),
+        ("map5", SelectMetric::Map5),
+        ("f1", SelectMetric::F1),
+    ] {
+        let e = clean()
+            .set(&[format!("train.select_metric={name}")])
+            .load_str("x.toml", "")
+            .unwrap();
+        assert_eq!(e.train.select_metric, metric);
+        assert_eq!(metric.to_string(), name);
+    }
+    let (e, _) = load_err("", &["train.select_metric=auc7"]);
+    assert!(
+        e.to_string().contains("auc20"),
+        "the error lists the choices: {e}"
+    );
 }

@@ -1,13 +1,15 @@
-//! Validation every `train.val_every` steps (and at the last): rank 0 evaluates the model on the
-//! validation split, logs the metrics to TensorBoard and `metrics.jsonl`, and reports the
-//! `train.select_metric` value; the other ranks wait.
+//! Validation every `train.val_every` steps (and at the last): every rank evaluates the model on
+//! the validation split, rank 0 logs the metrics to TensorBoard and `metrics.jsonl` and reports
+//! the `train.select_metric` value. The other ranks do the same work rather than wait for it: a
+//! first pass on a GPU compiles kernels and can outlast `dist.collective_timeout_s`, which would
+//! end a waiting rank's barrier in a false failure.
 
 use std::io::Write;
 use std::path::Path;
 
 use anyhow::Context;
 use burn::module::Module;
-use corrmoe_config::{Experiment, Split};
+use corrmoe_config::{Experiment, SelectMetric, Split};
 use corrmoe_data::{EvalPairs, Source};
 use corrmoe_geometry::MetricsSummary;
 
@@ -18,28 +20,23 @@ use crate::tensorboard::Tensorboard;
 use crate::trainer::{Session, source};
 
 pub struct Validator {
-    /// Rank 0's validation pairs.
     pairs: Option<Source>,
     every: u64,
-    /// `train.select_metric`.
-    metric: String,
+    metric: SelectMetric,
 }
 
 impl Validator {
     pub fn new(s: &Session) -> anyhow::Result<Self> {
         let exp: &Experiment = &s.exp;
         Ok(Self {
-            pairs: if s.rank == 0 {
-                source(exp, Split::Val)?
-            } else {
-                None
-            },
+            pairs: source(exp, Split::Val)?,
             every: exp.train.val_every.max(1),
-            metric: exp.train.select_metric.clone(),
+            metric: exp.train.select_metric,
         })
     }
 
-    /// When due, the selected metric (rank 0; `None` elsewhere and when not due).
+    /// When due, the selected metric (rank 0; `None` elsewhere and when not due). The passes of
+    /// all ranks end together in a barrier.
     pub fn validate(
         &self,
         s: &mut Session,
@@ -54,30 +51,33 @@ impl Validator {
             let model = s.model.valid();
             let pairs = EvalPairs::new(val.clone(), 2)?;
             let e = evaluate(pairs, &s.exp.eval, false, |b| predict(&model, b, &s.device))?;
-            let value = selected_metric(&e, &self.metric);
-            let rate = logger.rate(it);
-            if let Some(tb) = logger.tensorboard() {
-                scalars(tb, it, &e)?;
+            if s.rank == 0 {
+                let value = selected_metric(&e, self.metric);
+                let rate = logger.rate(it);
+                if let Some(tb) = logger.tensorboard() {
+                    scalars(tb, it, &e)?;
+                }
+                logger.println(&record(&s.exp.run.dir, it, &e, value, rate)?);
+                metric = Some(value);
             }
-            logger.println(&record(&s.exp.run.dir, it, &e, value, rate)?);
-            metric = Some(value);
         }
         s.collective.barrier()?;
         Ok(metric)
     }
 }
 
-/// The configured model-selection metric of a validation pass (percent).
-pub fn selected_metric(e: &Evaluation, name: &str) -> f64 {
+/// The configured model-selection metric of a validation pass (percent; F of a pass without
+/// labelled pairs is 0).
+pub fn selected_metric(e: &Evaluation, metric: SelectMetric) -> f64 {
     let o = &e.direct.overall;
-    match name {
-        "auc5" => o.auc[0],
-        "auc10" => o.auc[1],
-        "auc20" => o.auc[2],
-        "map5" => o.map[0],
-        "map10" => o.map[1],
-        "map20" => o.map[2],
-        _ => o.f1.unwrap_or(0.0),
+    match metric {
+        SelectMetric::Auc5 => o.auc[0],
+        SelectMetric::Auc10 => o.auc[1],
+        SelectMetric::Auc20 => o.auc[2],
+        SelectMetric::Map5 => o.map[0],
+        SelectMetric::Map10 => o.map[1],
+        SelectMetric::Map20 => o.map[2],
+        SelectMetric::F1 => o.f1.unwrap_or(0.0),
     }
 }
 
