@@ -28,6 +28,9 @@ pub trait Collective: Send {
     fn all_reduce_mean(&mut self, buckets: Vec<Tensor<1>>) -> Result<Vec<Tensor<1>>, DistError>;
     /// Returns once every rank has called it.
     fn barrier(&mut self) -> Result<(), DistError>;
+    /// [`barrier`](Collective::barrier) with its own time limit instead of the collective
+    /// timeout: for a wait known to be long (a peer still validating).
+    fn barrier_within(&mut self, limit: Duration) -> Result<(), DistError>;
     /// `root`'s bytes on every rank (the others' `bytes` are ignored): seeds, checksums, a
     /// decision taken on rank 0.
     fn broadcast_bytes(&mut self, root: usize, bytes: Vec<u8>) -> Result<Vec<u8>, DistError>;
@@ -53,6 +56,9 @@ impl Collective for Solo {
         Ok(buckets)
     }
     fn barrier(&mut self) -> Result<(), DistError> {
+        Ok(())
+    }
+    fn barrier_within(&mut self, _: Duration) -> Result<(), DistError> {
         Ok(())
     }
     fn broadcast_bytes(&mut self, root: usize, bytes: Vec<u8>) -> Result<Vec<u8>, DistError> {
@@ -458,6 +464,28 @@ impl Collective for TcpRing {
         }
     }
 
+    fn barrier_within(&mut self, limit: Duration) -> Result<(), DistError> {
+        self.check()?;
+        // The barrier's messages come in on both sockets; writes keep the usual timeout.
+        let set = |ring: &Self, t: Duration| {
+            ring.left
+                .set_read_timeout(Some(t))
+                .and_then(|_| ring.right.set_read_timeout(Some(t)))
+                .map_err(|source| DistError::PeerIo {
+                    rank: ring.rank,
+                    peer: (ring.rank + ring.world - 1) % ring.world,
+                    op: "setting the read timeout",
+                    source,
+                })
+        };
+        let result = set(self, limit).and_then(|_| self.barrier_inner());
+        let restored = set(self, self.timeout);
+        match result.and(restored) {
+            Ok(()) => Ok(()),
+            Err(e) => self.fail(e),
+        }
+    }
+
     fn broadcast_bytes(&mut self, root: usize, bytes: Vec<u8>) -> Result<Vec<u8>, DistError> {
         self.check()?;
         match self.broadcast_inner(root, bytes) {
@@ -653,6 +681,31 @@ mod tests {
             assert!(
                 err.contains("rank 2 closed") || err.contains("closed"),
                 "{err}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_barrier_within_a_longer_limit_outwaits_a_slow_peer_and_the_timeout_comes_back() {
+        let out = on_ring(3, Duration::from_millis(300), move |mut ring| {
+            let late = || std::thread::sleep(Duration::from_millis(1200));
+            if ring.rank() == 2 {
+                late();
+            }
+            let within = ring
+                .barrier_within(Duration::from_secs(10))
+                .map_err(|e| e.to_string());
+            // The usual timeout is back: the same wait now fails.
+            if ring.rank() == 2 {
+                late();
+            }
+            (within, ring.barrier().is_err())
+        });
+        for (rank, (within, failed)) in out.into_iter().enumerate() {
+            assert_eq!(within, Ok(()), "rank {rank}");
+            assert!(
+                failed || rank == 2,
+                "rank {rank}: the 300 ms timeout was not restored"
             );
         }
     }

@@ -446,6 +446,13 @@ impl Collective for Nccl {
         }
     }
 
+    fn barrier_within(&mut self, limit: Duration) -> Result<(), DistError> {
+        let timeout = std::mem::replace(&mut self.timeout, limit);
+        let result = self.barrier();
+        self.timeout = timeout;
+        result
+    }
+
     fn broadcast_bytes(&mut self, root: usize, bytes: Vec<u8>) -> Result<Vec<u8>, DistError> {
         self.check()?;
         match self.broadcast_inner(root, bytes) {

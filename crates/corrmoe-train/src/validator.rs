@@ -47,6 +47,7 @@ impl Validator {
             return Ok(None);
         }
         let mut metric = None;
+        let start = std::time::Instant::now();
         if let Some(val) = &self.pairs {
             let model = s.model.valid();
             let pairs = EvalPairs::new(val.clone(), 2)?;
@@ -61,7 +62,10 @@ impl Validator {
                 metric = Some(value);
             }
         }
-        s.collective.barrier()?;
+        // The others ran the same pass and may take a good deal longer (a busy host, kernels
+        // still compiling on their GPU): allow twice this rank's own pass on top of the timeout.
+        let timeout = std::time::Duration::from_secs(s.exp.dist.collective_timeout_s);
+        s.collective.barrier_within(timeout + 2 * start.elapsed())?;
         Ok(metric)
     }
 }
