@@ -452,3 +452,97 @@ fn a_pair_too_small_is_an_error_naming_it_or_skipped() {
     );
     assert!(!tmp.path().join("few.json").exists());
 }
+
+/// The model shipped in `models/` (its card: `models/README.md`).
+const SHIPPED: &str = "models/corrmoe-compact-synthetic.safetensors";
+/// Pair 0 of the real fixture as a user's text file of pixel matches, and its cameras.
+const EXAMPLE: &str = "models/example/templeR0001-templeR0029.txt";
+const TEMPLE_K: &str = "1520.4,1525.9,302.32,246.87";
+/// `inliers` and `e_hat` of the shipped model on the example pair, recorded when it was shipped.
+const SHIPPED_INLIERS: u64 = 1118;
+const SHIPPED_E_HAT: [f64; 9] = [
+    0.020750395953655243,
+    -0.43705427646636963,
+    0.5080653429031372,
+    0.5383038520812988,
+    0.0002644133928697556,
+    0.030036166310310364,
+    -0.5083817839622498,
+    -0.03601596876978874,
+    -0.0002610270166769624,
+];
+
+#[test]
+fn the_shipped_model_is_the_file_its_card_names() {
+    use sha2::Digest;
+    let bytes = std::fs::read(repo().join(SHIPPED)).unwrap();
+    let digest: String = sha2::Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    let card = std::fs::read_to_string(repo().join("models/README.md")).unwrap();
+    assert!(
+        card.contains(&format!("sha256 `{digest}`")),
+        "models/README.md does not name {SHIPPED}'s sha256 {digest}"
+    );
+    assert!(bytes.len() <= 16 << 20, "{} bytes", bytes.len());
+}
+
+#[test]
+fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
+    // What the model card's command does on a fresh clone: a text file of pixel matches.
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, example) = (repo().join(SHIPPED), repo().join(EXAMPLE));
+    let text = prune(
+        &[
+            model.to_str().unwrap(),
+            "--input",
+            example.to_str().unwrap(),
+            "--k1",
+            TEMPLE_K,
+            "--k2",
+            TEMPLE_K,
+            "--ransac",
+            "--output",
+            "pruned.json",
+        ],
+        tmp.path(),
+    );
+    let out = read_json(&tmp.path().join("pruned.json"));
+    let pair = &out["pairs"][0];
+    let truth = fixture_pairs(1).remove(0);
+    let gt = Pose {
+        r: truth.rotation(),
+        t: truth.translation(),
+    };
+    // The recorded output of this file on this pair (any change of the model or the pruning
+    // shows here): the inlier count and E-hat up to sign.
+    let inliers = pair["inliers"].as_u64().unwrap();
+    assert!(
+        inliers.abs_diff(SHIPPED_INLIERS) <= 2,
+        "{inliers} inliers\n{text}"
+    );
+    let e = matrix(&pair["e_hat"]);
+    let cos: f64 = e
+        .iter()
+        .zip(SHIPPED_E_HAT)
+        .map(|(a, b)| a * b)
+        .sum::<f64>()
+        .abs()
+        / (e.iter().map(|a| a * a).sum::<f64>().sqrt()
+            * SHIPPED_E_HAT.iter().map(|a| a * a).sum::<f64>().sqrt());
+    assert!(cos > 1.0 - 1e-6, "E-hat moved: {e:?}");
+    // And it is right: the mask keeps mostly true matches, the RANSAC pose is close.
+    let mask = bools(&pair["mask"]);
+    let true_kept = mask
+        .iter()
+        .zip(&truth.ys)
+        .filter(|(m, y)| **m && **y < corrmoe_data::INLIER_THRESHOLD)
+        .count();
+    assert!(
+        true_kept as f64 > 0.8 * inliers as f64,
+        "{true_kept} of {inliers}"
+    );
+    let e = pose_error(&pose(&pair["ransac_pose"]).expect("a RANSAC pose"), &gt);
+    assert!(e.rotation < 2.0 && e.translation < 5.0, "{e:?}");
+}
