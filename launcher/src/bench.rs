@@ -1,8 +1,11 @@
 //! `corrmoe-launch bench`: the training step (forward + losses + backward + Adam) and inference
-//! timed on one device, printed as a table (and JSON). Not a test: numbers depend on the machine.
+//! timed on one device, printed as a table (and JSON). Not a test: numbers depend on the machine,
+//! except one check: on a cubecl device (wgpu, CUDA) a training step after the warm-up compiles no
+//! kernel and runs no autotune, or the bench fails.
 
+use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use burn::module::Module;
@@ -51,24 +54,42 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Runs `body` on `state` for the warm-up and then the timed steps (told which it is in) and returns
-/// the state and the timed steps' milliseconds. Each step is reported on stderr as it ends: on a
-/// GPU the first steps compile and tune every kernel, which takes long, and a silent wait looks
-/// like a hang.
+/// the state, the timed steps' milliseconds and, with a kernel log, what the timed steps compiled
+/// and tuned. Each step is reported on stderr as it ends: on a GPU the first steps compile and
+/// tune every kernel, which takes long, and a silent wait looks like a hang.
 fn timed<S>(
     what: &str,
     args: &BenchArgs,
+    log: Option<&KernelLog>,
     mut state: S,
     mut body: impl FnMut(S, bool) -> anyhow::Result<S>,
-) -> anyhow::Result<(S, Vec<f64>)> {
+) -> anyhow::Result<(S, Vec<f64>, Kernels)> {
     let mut ms = Vec::with_capacity(args.steps);
+    let mut after_warmup = Kernels::default();
+    let mut mark = log.map(KernelLog::mark).transpose()?;
     for step in 0..args.warmup + args.steps {
         let t0 = Instant::now();
         let timed = step >= args.warmup;
         state = body(state, timed)?;
         let elapsed = t0.elapsed().as_secs_f64() * 1e3;
         let kind = if timed { "" } else { " (warm-up)" };
+        let mut kernels = String::new();
+        if let (Some(log), Some(from)) = (log, mark) {
+            let to = log.mark()?;
+            let k = log.between(from, to)?;
+            kernels = format!(
+                ", {} kernels compiled, {} autotune runs",
+                k.compiled.len(),
+                k.tuned.len()
+            );
+            if timed {
+                after_warmup.compiled.extend(k.compiled);
+                after_warmup.tuned.extend(k.tuned);
+            }
+            mark = Some(to);
+        }
         eprintln!(
-            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch)",
+            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch{kernels})",
             step + 1,
             args.warmup + args.steps,
             launched().elapsed().as_secs_f64()
@@ -77,7 +98,123 @@ fn timed<S>(
             ms.push(elapsed);
         }
     }
-    Ok((state, ms))
+    Ok((state, ms, after_warmup))
+}
+
+/// cubecl's compilation and autotune logs, read back to count what each step compiled and tuned
+/// (cubecl keeps no such counter). Issue 17: after the warm-up, a step at fixed B and N must do
+/// neither, or its time is compilation and tuning, which no GPU starts fast on.
+struct KernelLog {
+    compile: PathBuf,
+    tune: PathBuf,
+    /// The file the bench made for the logs that cubecl's configuration did not send to one.
+    temp: Option<PathBuf>,
+}
+
+/// How far each log had got.
+#[derive(Clone, Copy, PartialEq)]
+struct Mark {
+    compile: u64,
+    tune: u64,
+}
+
+/// The log lines of what was compiled and what was tuned (one line each).
+#[derive(Default)]
+struct Kernels {
+    compiled: Vec<String>,
+    tuned: Vec<String>,
+}
+
+impl KernelLog {
+    /// cubecl's configuration (`cubecl.toml` and `CUBECL_*`, as cubecl itself would read them)
+    /// with both loggers on and each writing to a file: its own where the configuration names one
+    /// (`tools/device/h100.sh` keeps its `cubecl.log`), else one in the temporary directory.
+    /// Appending, so that the two loggers can share a file. cubecl reads its configuration once,
+    /// so this runs before the device is first used.
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
+    fn install() -> anyhow::Result<Self> {
+        use cubecl_runtime::config::autotune::AutotuneLogLevel;
+        use cubecl_runtime::config::compilation::CompilationLogLevel;
+        use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
+        let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
+        let temp = std::env::temp_dir().join(format!("corrmoe-bench-{}.log", std::process::id()));
+        let (c, t) = (&mut config.compilation.logger, &mut config.autotune.logger);
+        if matches!(c.level, CompilationLogLevel::Disabled) {
+            c.level = CompilationLogLevel::Basic;
+        }
+        if matches!(t.level, AutotuneLogLevel::Disabled) {
+            t.level = AutotuneLogLevel::Minimal;
+        }
+        (c.append, t.append) = (true, true);
+        let made = c.file.is_none() || t.file.is_none();
+        let log = Self {
+            compile: c.file.get_or_insert_with(|| temp.clone()).clone(),
+            tune: t.file.get_or_insert_with(|| temp.clone()).clone(),
+            temp: made.then_some(temp),
+        };
+        anyhow::ensure!(
+            CubeClRuntimeConfig::try_set(config),
+            "cubecl's configuration was read before the bench could turn its loggers on"
+        );
+        Ok(log)
+    }
+
+    /// Both logs' lengths once they stop growing: cubecl writes compilations from a thread of its
+    /// own, after the step that compiled them may have ended.
+    fn mark(&self) -> anyhow::Result<Mark> {
+        let len = |p: &Path| std::fs::metadata(p).map_or(0, |m| m.len());
+        let mut at = Mark {
+            compile: len(&self.compile),
+            tune: len(&self.tune),
+        };
+        loop {
+            std::thread::sleep(Duration::from_millis(50));
+            let now = Mark {
+                compile: len(&self.compile),
+                tune: len(&self.tune),
+            };
+            if now == at {
+                return Ok(at);
+            }
+            at = now;
+        }
+    }
+
+    /// What was compiled and tuned between two marks: `[Compiling kernel] NAME` lines (or
+    /// `[START_KERNEL_COMPILATION]` at level "full") and autotune's `Fastest result NAME-KEY`.
+    fn between(&self, from: Mark, to: Mark) -> anyhow::Result<Kernels> {
+        let lines = |path: &Path, from: u64, to: u64, kinds: &[&str]| -> anyhow::Result<_> {
+            let mut text = Vec::new();
+            if to > from {
+                let mut file = std::fs::File::open(path)
+                    .with_context(|| format!("reading cubecl's log {}", path.display()))?;
+                file.seek(SeekFrom::Start(from))?;
+                file.take(to - from).read_to_end(&mut text)?;
+            }
+            Ok(String::from_utf8_lossy(&text)
+                .lines()
+                .filter(|l| kinds.iter().any(|k| l.starts_with(k)))
+                .map(str::to_owned)
+                .collect())
+        };
+        Ok(Kernels {
+            compiled: lines(
+                &self.compile,
+                from.compile,
+                to.compile,
+                &["[Compiling kernel]", "[START_KERNEL_COMPILATION]"],
+            )?,
+            tuned: lines(&self.tune, from.tune, to.tune, &["Fastest result"])?,
+        })
+    }
+}
+
+impl Drop for KernelLog {
+    fn drop(&mut self) {
+        if let Some(temp) = &self.temp {
+            let _ = std::fs::remove_file(temp);
+        }
+    }
 }
 
 /// When the process started (the clock of "launch to first step").
@@ -128,6 +265,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     launched();
     let exp = experiment(args.experiment.as_deref(), &args.set, args.n)?;
     let spec: DeviceSpec = args.device.parse()?;
+    #[cfg(any(feature = "wgpu", feature = "cuda"))]
+    let log = (spec != DeviceSpec::Cpu)
+        .then(KernelLog::install)
+        .transpose()?;
+    #[cfg(not(any(feature = "wgpu", feature = "cuda")))]
+    let log: Option<KernelLog> = None;
     let plain = device(&spec)?;
     plain.seed(exp.train.seed);
     let dev = plain.clone().autodiff();
@@ -152,7 +295,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     // With --phases each half of the step ends in a device sync: the split, at some cost to it.
     let mut phases = [Vec::new(), Vec::new()];
     let sync = || plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"));
-    let (model, times) = timed("train", args, model, |model, timed| {
+    let (model, times, kernels) = timed("train", args, log.as_ref(), model, |model, timed| {
         let noise = sampler.sample(b, &mut rng);
         let (model, report) = if args.phases {
             let t = Instant::now();
@@ -189,7 +332,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]),
         &plain,
     );
-    let (_, infer) = timed("infer", args, (), |(), _| {
+    let (_, infer, _) = timed("infer", args, log.as_ref(), (), |(), _| {
         let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
         to_host(out.e_hat).map(drop)
     })?;
@@ -207,7 +350,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             xs: xs.to_vec(),
         })
         .collect();
-    let (_, pruning) = timed("prune", args, (), |(), _| {
+    let (_, pruning, _) = timed("prune", args, log.as_ref(), (), |(), _| {
         crate::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain).map(drop)
     })?;
     let prune_ms = median(pruning);
@@ -239,15 +382,52 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         losses[losses.len() - 1]
     );
     if let Some(path) = &args.json {
-        let json = serde_json::json!({
+        let mut json = serde_json::json!({
             "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
             "train_ms": train_ms, "phases_ms": phase_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms,
             "prune_ms": prune_ms, "prune_pairs_per_s": prune_pairs_s, "losses": losses,
         });
+        if log.is_some() {
+            json["train_kernels_compiled"] = kernels.compiled.len().into();
+            json["train_autotune_runs"] = kernels.tuned.len().into();
+        }
         corrmoe_train::checkpoint::write_atomic(
             path,
             serde_json::to_string_pretty(&json)?.as_bytes(),
         )?;
+    }
+    if log.is_some() {
+        let Kernels { compiled, tuned } = &kernels;
+        println!(
+            "kernels compiled in timed steps: {}, autotune runs: {}",
+            compiled.len(),
+            tuned.len()
+        );
+        if !compiled.is_empty() || !tuned.is_empty() {
+            // which kernels, and which autotune keys (a key holds the shape), most frequent first
+            for lines in [compiled, tuned] {
+                let mut counts = std::collections::BTreeMap::<&str, usize>::new();
+                for line in lines {
+                    *counts
+                        .entry(line.split(". Top 3").next().unwrap())
+                        .or_default() += 1;
+                }
+                let mut counts: Vec<_> = counts.into_iter().collect();
+                counts.sort_by_key(|&(_, n)| std::cmp::Reverse(n));
+                for (line, n) in counts.iter().take(10) {
+                    println!("  {n} x {line}");
+                }
+                if counts.len() > 10 {
+                    println!("  ... and {} more", counts.len() - 10);
+                }
+            }
+            anyhow::bail!(
+                "FAIL: after the warm-up, training steps at fixed B and N compiled {} kernels and \
+                 ran {} autotunes (issue 17: none allowed)",
+                compiled.len(),
+                tuned.len()
+            );
+        }
     }
     Ok(())
 }
