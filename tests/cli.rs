@@ -262,8 +262,9 @@ fn check_args(device: &str) -> Vec<&str> {
     args
 }
 
-/// Every quantity `check` compares is in its table, compared (not skipped) and within tolerance.
-fn assert_check_passes(mut cmd: std::process::Command) {
+/// Every quantity `check` compares is in its table, compared (not skipped) and within tolerance;
+/// returns what it printed.
+fn assert_check_passes(mut cmd: std::process::Command) -> String {
     let text = ok(&run(&mut cmd));
     for row in [
         "| kNN graph of the input (k=9), indices differing |",
@@ -280,6 +281,7 @@ fn assert_check_passes(mut cmd: std::process::Command) {
         );
     }
     assert!(text.contains("check passed"), "{text}");
+    text
 }
 
 /// The GPU code path (burn-cubecl and its kernel fusion, which CUDA shares with wgpu) against the
@@ -299,6 +301,11 @@ fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
     )
     .unwrap();
     let mut cmd = command(&check_args("wgpu"), tmp.path());
-    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu");
-    assert_check_passes(cmd);
+    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu").env("RUST_LOG", "info");
+    let text = assert_check_passes(cmd);
+    // cubecl's own log records reach the log, with their source (its autotuner: "Tuning <key>")
+    assert!(
+        text.lines().any(|l| l.contains("cubecl_runtime::tune") && l.contains("Tuning")),
+        "no cubecl log record under RUST_LOG=info in\n{text}"
+    );
 }

@@ -159,11 +159,16 @@ pub enum Gate {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Dispatch {
-    /// Each expert runs on the tokens routed to it only: top_k/E of the expert FLOPs, at the
-    /// cost of reading the routing back to the host once per layer.
+    /// Sparse on the CPU, dense on a GPU (cubecl): a GPU step must keep its shapes to run
+    /// compiled and tuned kernels, and a CPU step pays for every FLOP.
     #[default]
+    Auto,
+    /// Each expert runs on the tokens routed to it only: top_k/E of the expert FLOPs, at the
+    /// cost of reading the routing back to the host once per layer and of matrix products
+    /// sized by each step's token counts.
     Sparse,
-    /// Every expert runs on every token and the gate weights select; no readback.
+    /// Every expert runs on every token and the gate weights select: E/top_k times the expert
+    /// FLOPs, no readback, the same shapes every step.
     Dense,
 }
 
@@ -218,7 +223,7 @@ impl Default for ModelConfig {
             width: 256,
             heads: 4,
             gate: Gate::Paper,
-            dispatch: Dispatch::Sparse,
+            dispatch: Dispatch::Auto,
             oa_filters: 2,
             stem_resblocks: 4,
             expert_mult: 2,

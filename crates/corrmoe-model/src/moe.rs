@@ -11,6 +11,16 @@ use crate::flow_attention::FlowAttention;
 use crate::layers::linear;
 use corrmoe_config::{Dispatch, Gate, ModelConfig};
 
+/// Whether `dispatch` runs every expert on every token on `device` (`Auto`: everywhere but on
+/// burn's flex CPU backend).
+pub fn dense_dispatch(dispatch: Dispatch, device: &Device) -> bool {
+    match dispatch {
+        Dispatch::Dense => true,
+        Dispatch::Sparse => false,
+        Dispatch::Auto => device.clone().without_autodiff() != Device::flex(),
+    }
+}
+
 /// A position-wise FFN `D -> mult*D -> D` with GELU ([CHOICE] 16).
 #[derive(Module, Debug)]
 pub struct Expert {
@@ -60,7 +70,7 @@ impl Moe {
                 .collect(),
             top_k: cfg.top_k,
             switch_gate: cfg.gate == Gate::Switch,
-            dense: cfg.dispatch == Dispatch::Dense,
+            dense: dense_dispatch(cfg.dispatch, device),
         }
     }
 

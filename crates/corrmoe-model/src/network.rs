@@ -2,6 +2,7 @@
 
 use burn::module::{Flag, Module, ModuleMapper, ModuleVisitor, Param};
 use burn::prelude::*;
+use burn::tensor::IndexingUpdateOp;
 use burn::tensor::activation::{relu, tanh};
 
 use crate::eight_point::{episym, weighted_eight_point};
@@ -47,10 +48,29 @@ fn gather_rows(x: Tensor<3>, idx: Tensor<2, Int>) -> Tensor<3> {
     x.gather(1, idx.reshape([b, n, 1]).expand([b, n, c]))
 }
 
-/// The `keep` highest-scoring indices of `scores: [B, N]`, best first.
-fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
-    let b = scores.dims()[0];
-    let (_, order) = scores.detach().sort_descending_with_indices(1);
+/// The `keep` highest-scoring indices of `scores: [B, N]`, best first, ties in index order (a
+/// stable descending sort; NaN ranks last).
+///
+/// Ranked on the device: point `i`'s rank is the number of points that precede it, and the
+/// order is the ranks' inverse permutation. burn's sort reads the scores back to the host on
+/// burn-cubecl and its device top-k unrolls `keep` slots per thread; this costs a `[B, N, N]`
+/// comparison, the size of the kNN's distance matrix.
+pub fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
+    let [b, n] = scores.dims();
+    let device = scores.device();
+    let s = scores.detach();
+    let s = s.clone().mask_fill(s.is_nan(), f32::NEG_INFINITY);
+    let (si, sj) = (s.clone().reshape([b, n, 1]), s.reshape([b, 1, n]));
+    let index = Tensor::<1, Int>::arange(0..n as i64, &device);
+    let earlier = index.clone().reshape([1, 1, n]).lower(index.clone().reshape([1, n, 1]));
+    let precedes = sj.clone().greater(si.clone()).bool_or(sj.equal(si).bool_and(earlier));
+    let rank = precedes.float().sum_dim(2).reshape([b, n]).int();
+    let order = Tensor::<2, Int>::zeros([b, n], &device).scatter(
+        1,
+        rank,
+        index.reshape([1, n]).expand([b, n]),
+        IndexingUpdateOp::Add,
+    );
     order.slice([0..b, 0..keep])
 }
 

@@ -8,7 +8,8 @@ use corrmoe_config::Gate;
 use corrmoe_model::flow_attention::FlowAttention;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
 use corrmoe_model::mdab::Mdab;
-use corrmoe_model::moe::Moe;
+use corrmoe_model::moe::{Moe, dense_dispatch};
+use corrmoe_model::network::top_indices;
 use corrmoe_model::pmix::{PmixDraw, mix};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -268,7 +269,7 @@ fn sparse_dispatch_equals_every_expert_run_densely() {
             ..Default::default()
         };
         let mut moe = Moe::new(&cfg, &device);
-        assert!(!moe.dense, "sparse dispatch is the default");
+        assert!(!moe.dense, "the default dispatch is sparse on the CPU");
         // large inputs, so that the router's logits differ between tokens more than its biases
         let big: Vec<f32> = random(4, b * n * d).iter().map(|v| v * scale).collect();
         let x = tensor3(&big, [b, n, d], &device).require_grad();
@@ -324,6 +325,13 @@ fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_trai
         perm: vec![2, 0, 1],
     };
     assert_eq!(values(mix(tensor3(&x, [b, n, c], &plain), None, 1e-6)), x);
+    // in training a site that is off runs the same operations with each sample as its own partner
+    let off = values(mix(
+        tensor3(&x, [b, n, c], &Device::flex().autodiff()),
+        None,
+        1e-6,
+    ));
+    assert_close("an off site in training", &off, &x, 1e-5);
     assert_eq!(
         values(mix(tensor3(&x, [b, n, c], &plain), Some(&draw), 1e-6)),
         x,
@@ -380,4 +388,37 @@ fn batch_norm_over_axis_1_equals_channels_last_batch_norm_of_the_transpose() {
     let got = values(by_axis.valid().forward_axis1(x.clone()));
     let want = values(last.valid().forward(x.swap_dims(1, 2)).swap_dims(1, 2));
     assert_close("evaluation", &got, &want, 1e-5);
+}
+
+#[test]
+fn the_pruning_ranks_like_a_stable_descending_sort_on_the_host() {
+    let device = Device::flex();
+    let (b, n, keep) = (3, 64, 20);
+    // coarse values, so that many scores tie; NaN ranks last
+    let mut scores: Vec<f32> = random(11, b * n).iter().map(|v| (v * 8.0).round()).collect();
+    scores[5] = f32::NAN;
+    scores[n + 7] = f32::INFINITY;
+    let got: Vec<i64> = top_indices(Tensor::<2>::from_data(TensorData::new(scores.clone(), [b, n]), &device), keep)
+        .into_data()
+        .convert::<i64>()
+        .try_into_vec()
+        .unwrap();
+    for s in 0..b {
+        let row = &scores[s * n..(s + 1) * n];
+        let key = |i: usize| if row[i].is_nan() { f32::NEG_INFINITY } else { row[i] };
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&i, &j| key(j).total_cmp(&key(i))); // stable: ties keep index order
+        let want: Vec<i64> = order[..keep].iter().map(|&i| i as i64).collect();
+        assert_eq!(&got[s * keep..(s + 1) * keep], &want[..], "sample {s}");
+    }
+}
+
+#[test]
+fn auto_dispatch_is_sparse_on_the_cpu_and_the_explicit_choices_hold() {
+    use corrmoe_config::Dispatch;
+    for device in [Device::flex(), Device::flex().autodiff()] {
+        assert!(!dense_dispatch(Dispatch::Auto, &device));
+        assert!(!dense_dispatch(Dispatch::Sparse, &device));
+        assert!(dense_dispatch(Dispatch::Dense, &device));
+    }
 }
