@@ -286,9 +286,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         alpha: exp.model.pmix.alpha,
     };
     println!(
-        "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} timed steps",
+        "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} expert dispatch, {} timed steps",
         batch.n,
         model.parameter_count(),
+        if corrmoe_model::moe::dense_dispatch(exp.model.dispatch, &dev) { "dense" } else { "sparse" },
         args.steps
     );
     let mut losses = Vec::new();
