@@ -19,6 +19,17 @@ pub struct PmixDraw {
     pub perm: Vec<usize>,
 }
 
+impl PmixDraw {
+    /// Each sample mixed with itself: the identity, up to rounding, through the same operations
+    /// as a real draw.
+    pub fn identity(batch: usize) -> Self {
+        Self {
+            lambda: vec![1.0; batch],
+            perm: (0..batch).collect(),
+        }
+    }
+}
+
 /// The draws of one training step; `None` at a site means "not applied this step".
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PmixNoise {
@@ -34,6 +45,10 @@ impl PmixNoise {
 
 /// Draws PMix decisions: one Bernoulli(p) per site, `lambda ~ Beta(alpha, alpha)` per sample,
 /// a uniform random permutation of the batch.
+///
+/// A site that is off this step gets [`PmixDraw::identity`], not `None`: every training step
+/// then runs the same operations, so a GPU fuses, compiles and tunes them once rather than for
+/// each combination of sites met. (`PmixNoise::off()` still skips PMix entirely.)
 #[derive(Clone, Debug)]
 pub struct PmixSampler {
     pub p: f64,
@@ -50,6 +65,8 @@ impl PmixSampler {
                 let mut perm: Vec<usize> = (0..batch).collect();
                 perm.shuffle(rng);
                 *site = Some(PmixDraw { lambda, perm });
+            } else {
+                *site = Some(PmixDraw::identity(batch));
             }
         }
         noise
@@ -59,26 +76,12 @@ impl PmixSampler {
 /// Apply one draw to `x: [B, N, C]` during training (the identity on a device without autodiff):
 /// normalise each (sample, channel) by its detached mean and unbiased standard deviation over the
 /// points, then re-style with the mixed statistics.
-///
-/// A site that is off (`None`) mixes each sample with itself (`lambda = 1`), the identity up to
-/// rounding: every training step then runs the same operations, so a GPU fuses, compiles and
-/// tunes them once rather than for each combination of sites met.
 pub fn mix(x: Tensor<3>, draw: Option<&PmixDraw>, eps: f64) -> Tensor<3> {
+    let Some(draw) = draw else { return x };
     if !x.device().is_autodiff() {
         return x; // evaluation: PMix is the identity
     }
     let [b, n, _] = x.dims();
-    let identity;
-    let draw = match draw {
-        Some(draw) => draw,
-        None => {
-            identity = PmixDraw {
-                lambda: vec![1.0; b],
-                perm: (0..b).collect(),
-            };
-            &identity
-        }
-    };
     let device = x.device();
     let (var, mu) = x.clone().detach().var_mean_bias(1); // [B,1,C]
     let sigma = (var * (n as f64 / (n.max(2) - 1) as f64) + eps).sqrt();

@@ -10,7 +10,7 @@ use corrmoe_model::knn::{gather_neighbours, knn_indices};
 use corrmoe_model::mdab::Mdab;
 use corrmoe_model::moe::{Moe, dense_dispatch};
 use corrmoe_model::network::top_indices;
-use corrmoe_model::pmix::{PmixDraw, mix};
+use corrmoe_model::pmix::{PmixDraw, PmixSampler, mix};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -325,10 +325,14 @@ fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_trai
         perm: vec![2, 0, 1],
     };
     assert_eq!(values(mix(tensor3(&x, [b, n, c], &plain), None, 1e-6)), x);
-    // in training a site that is off runs the same operations with each sample as its own partner
+    // a site the sampler leaves off runs the same operations with each sample as its own partner
+    let sampled = PmixSampler { p: 0.0, alpha: 0.2 }.sample(b, &mut ChaCha8Rng::seed_from_u64(3));
+    for site in &sampled.sites {
+        assert_eq!(site.as_ref(), Some(&PmixDraw::identity(b)));
+    }
     let off = values(mix(
         tensor3(&x, [b, n, c], &Device::flex().autodiff()),
-        None,
+        sampled.sites[0].as_ref(),
         1e-6,
     ));
     assert_close("an off site in training", &off, &x, 1e-5);
