@@ -301,11 +301,13 @@ fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
     )
     .unwrap();
     let mut cmd = command(&check_args("wgpu"), tmp.path());
-    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu").env("RUST_LOG", "info");
+    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu")
+        .env("RUST_LOG", "info");
     let text = assert_check_passes(cmd);
     // cubecl's own log records reach the log, with their source (its autotuner: "Tuning <key>")
     assert!(
-        text.lines().any(|l| l.contains("cubecl_runtime::tune") && l.contains("Tuning")),
+        text.lines()
+            .any(|l| l.contains("cubecl_runtime::tune") && l.contains("Tuning")),
         "no cubecl log record under RUST_LOG=info in\n{text}"
     );
 }

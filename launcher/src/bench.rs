@@ -289,7 +289,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         "corrmoe bench: device {spec}, B={b}, N={}, {} parameters, {} expert dispatch, {} timed steps",
         batch.n,
         model.parameter_count(),
-        if corrmoe_model::moe::dense_dispatch(exp.model.dispatch, &dev) { "dense" } else { "sparse" },
+        if corrmoe_model::moe::dense_dispatch(exp.model.dispatch, &dev) {
+            "dense"
+        } else {
+            "sparse"
+        },
         args.steps
     );
     let mut losses = Vec::new();

@@ -62,8 +62,14 @@ pub fn top_indices(scores: Tensor<2>, keep: usize) -> Tensor<2, Int> {
     let s = s.clone().mask_fill(s.is_nan(), f32::NEG_INFINITY);
     let (si, sj) = (s.clone().reshape([b, n, 1]), s.reshape([b, 1, n]));
     let index = Tensor::<1, Int>::arange(0..n as i64, &device);
-    let earlier = index.clone().reshape([1, 1, n]).lower(index.clone().reshape([1, n, 1]));
-    let precedes = sj.clone().greater(si.clone()).bool_or(sj.equal(si).bool_and(earlier));
+    let earlier = index
+        .clone()
+        .reshape([1, 1, n])
+        .lower(index.clone().reshape([1, n, 1]));
+    let precedes = sj
+        .clone()
+        .greater(si.clone())
+        .bool_or(sj.equal(si).bool_and(earlier));
     let rank = precedes.float().sum_dim(2).reshape([b, n]).int();
     let order = Tensor::<2, Int>::zeros([b, n], &device).scatter(
         1,

@@ -399,17 +399,29 @@ fn the_pruning_ranks_like_a_stable_descending_sort_on_the_host() {
     let device = Device::flex();
     let (b, n, keep) = (3, 64, 20);
     // coarse values, so that many scores tie; NaN ranks last
-    let mut scores: Vec<f32> = random(11, b * n).iter().map(|v| (v * 8.0).round()).collect();
+    let mut scores: Vec<f32> = random(11, b * n)
+        .iter()
+        .map(|v| (v * 8.0).round())
+        .collect();
     scores[5] = f32::NAN;
     scores[n + 7] = f32::INFINITY;
-    let got: Vec<i64> = top_indices(Tensor::<2>::from_data(TensorData::new(scores.clone(), [b, n]), &device), keep)
-        .into_data()
-        .convert::<i64>()
-        .try_into_vec()
-        .unwrap();
+    let got: Vec<i64> = top_indices(
+        Tensor::<2>::from_data(TensorData::new(scores.clone(), [b, n]), &device),
+        keep,
+    )
+    .into_data()
+    .convert::<i64>()
+    .try_into_vec()
+    .unwrap();
     for s in 0..b {
         let row = &scores[s * n..(s + 1) * n];
-        let key = |i: usize| if row[i].is_nan() { f32::NEG_INFINITY } else { row[i] };
+        let key = |i: usize| {
+            if row[i].is_nan() {
+                f32::NEG_INFINITY
+            } else {
+                row[i]
+            }
+        };
         let mut order: Vec<usize> = (0..n).collect();
         order.sort_by(|&i, &j| key(j).total_cmp(&key(i))); // stable: ties keep index order
         let want: Vec<i64> = order[..keep].iter().map(|&i| i as i64).collect();
