@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm sparse dense base profile phases torch train pretrain nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm sparse base profile phases torch train pretrain nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried). Results go to $OUT.
@@ -59,7 +59,8 @@ for stage in "$@"; do
           --set model.clusters=50 --set "model.dispatch=\"$d\"" 2>&1 | tee "$OUT/smoke_$d.txt"
       done ;;
     opt)
-      # The first steps compile and tune every kernel: in one session 150 s did not reach the table.
+      # The default configuration (dispatch "auto": dense on the GPU). The first steps compile and
+      # tune every kernel: in one session 150 s did not reach the table.
       timeout ${OPT_LIMIT:-400} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
     warm)
@@ -70,10 +71,6 @@ for stage in "$@"; do
       # The paper's sparse dispatch (each expert on its own tokens; shapes change every step).
       timeout ${SPARSE_LIMIT:-150} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --set 'model.dispatch="sparse"' --json "$OUT/sparse_bench.json" 2>&1 | tee "$OUT/sparse_bench.txt" ;;
-    dense)
-      # The same steps with every expert run on every token (model.dispatch = "dense").
-      timeout 150 $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
-        --set 'model.dispatch="dense"' --json "$OUT/dense_bench.json" 2>&1 | tee "$OUT/dense_bench.txt" ;;
     base)
       # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
       timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
