@@ -77,10 +77,10 @@ for stage in "$@"; do
         --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
     profile)
       # Every kernel timed (cubecl's profiler syncs after each), summed by name over 3 steps.
-      cubecl_toml "$(printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' "$OUT/profile.log")"
+      cubecl_toml "$(printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' /tmp/profile.log)"
       timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 2 --warmup 1 >/dev/null 2>&1
       cubecl_toml
-      python3 tools/device/profile_summary.py "$OUT/profile.log" | tee "$OUT/profile.txt" ;;
+      python3 tools/device/profile_summary.py /tmp/profile.log | tee "$OUT/profile.txt" ;;
     phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
@@ -105,15 +105,23 @@ for stage in "$@"; do
       timeout 60 $BIN eval /tmp/qs --data /tmp/qs/val.hdf5 --device cuda 2>&1 | tee -a "$OUT/train.txt" | tail -8 ;;
     pretrain)
       # The shipped model's experiment on the GPU (issue 19): the launcher's SIGTERM at the time
-      # limit writes a checkpoint; then its weights, TensorBoard log and the real-pair evaluation.
-      rm -rf /tmp/pt
+      # limit writes a checkpoint; then the real-pair evaluation on the GPU. The run directory
+      # (latest checkpoint, TensorBoard log, metrics) comes back split into 15 MiB parts
+      # (pt.tar.part-*: $OUT takes files of at most 16 MiB); carried as .device/pt/, the next
+      # call resumes it (`cat .device/pt/pt.tar.part-* | tar -x`; `export` makes the weights).
+      rm -rf /tmp/pt && mkdir -p /tmp/pt
+      resume=()
+      if ls .device/pt/pt.tar.part-* >/dev/null 2>&1; then
+        cat .device/pt/pt.tar.part-* | tar -x -C /tmp/pt && resume=(--resume)
+        echo "resuming from $(ls /tmp/pt/checkpoints)"
+      fi
       timeout ${PRETRAIN_LIMIT:-300} $BIN experiments/synthetic-pretrain.toml --device cuda \
         --nproc-per-node 1 --set 'run.dir="/tmp/pt"' --set train.batch_size=${PRETRAIN_BATCH:-16} \
-        --set train.iterations=${PRETRAIN_ITERS:-1500} 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
-      $BIN export /tmp/pt --out "$OUT/pretrain.safetensors" 2>&1 | tail -2
+        --set train.iterations=${PRETRAIN_ITERS:-1500} "${resume[@]}" 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
       timeout 90 $BIN eval /tmp/pt --data tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5 \
         --device cuda --ransac --json "$OUT/pretrain_eval.json" 2>&1 | tee -a "$OUT/pretrain.txt" | tail -14
-      tar -C /tmp/pt -cf "$OUT/pretrain_tb.tar" tb config.resolved.toml ;;
+      last=$(ls /tmp/pt/checkpoints | grep '^ckpt-' | sort | tail -1)
+      tar -C /tmp/pt -cf - config.resolved.toml metrics.jsonl tb "checkpoints/$last" | split -b 15M - "$OUT/pt.tar.part-" ;;
     nccl-test)
       # corrmoe-dist's NCCL tests (all-reduce values checked against the host mean; 25 MiB timed),
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried
@@ -124,3 +132,11 @@ for stage in "$@"; do
   esac
   save_cache
 done
+
+# At most 8 files come back from $OUT: past that, the small ones (text, JSON, logs) go into one
+# results.tar (`tar -xf results.tar` here).
+if [ "$(ls "$OUT" | wc -l)" -gt 8 ]; then
+  small=$(cd "$OUT" && find . -maxdepth 1 -type f -size -2M ! -name '*.part-*' -printf '%P\n')
+  (cd "$OUT" && tar -cf results.tar $small && rm -f $small)
+fi
+ls -la "$OUT"
