@@ -120,6 +120,9 @@ for stage in "$@"; do
         --set train.iterations=${PRETRAIN_ITERS:-1500} "${resume[@]}" 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
       timeout 90 $BIN eval /tmp/pt --data tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5 \
         --device cuda --ransac --json "$OUT/pretrain_eval.json" 2>&1 | tee -a "$OUT/pretrain.txt" | tail -14
+      # The run's own choice (best validation) as weights: best.corrmoe with Adam's state would
+      # not fit the 8 files, and a resumed run keeps its best score, not this file.
+      [ -f /tmp/pt/checkpoints/best.corrmoe ] && $BIN export /tmp/pt --best --out "$OUT/pretrain-best.safetensors" 2>&1 | tail -2
       last=$(ls /tmp/pt/checkpoints | grep '^ckpt-' | sort | tail -1)
       tar -C /tmp/pt -cf - config.resolved.toml metrics.jsonl tb "checkpoints/$last" | split -b 15M - "$OUT/pt.tar.part-" ;;
     nccl-test)
