@@ -126,7 +126,7 @@ struct Kernels {
 }
 
 impl KernelLog {
-    /// cubecl's configuration (`cubecl.toml` and `CUBECL_*`, as cubecl itself would read them)
+    /// cubecl's configuration (`configure_cubecl`: as cubecl reads it, the kernel cache on)
     /// with both loggers on and each writing to a file: its own where the configuration names one
     /// (`tools/device/h100.sh` keeps its `cubecl.log`), else one in the temporary directory.
     /// Appending, so that the two loggers can share a file. cubecl reads its configuration once,
@@ -135,28 +135,24 @@ impl KernelLog {
     fn install() -> anyhow::Result<Self> {
         use cubecl_runtime::config::autotune::AutotuneLogLevel;
         use cubecl_runtime::config::compilation::CompilationLogLevel;
-        use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
-        let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
         let temp = std::env::temp_dir().join(format!("corrmoe-bench-{}.log", std::process::id()));
-        let (c, t) = (&mut config.compilation.logger, &mut config.autotune.logger);
-        if matches!(c.level, CompilationLogLevel::Disabled) {
-            c.level = CompilationLogLevel::Basic;
-        }
-        if matches!(t.level, AutotuneLogLevel::Disabled) {
-            t.level = AutotuneLogLevel::Minimal;
-        }
-        (c.append, t.append) = (true, true);
-        let made = c.file.is_none() || t.file.is_none();
-        let log = Self {
-            compile: c.file.get_or_insert_with(|| temp.clone()).clone(),
-            tune: t.file.get_or_insert_with(|| temp.clone()).clone(),
-            temp: made.then_some(temp),
-        };
-        anyhow::ensure!(
-            CubeClRuntimeConfig::try_set(config),
-            "cubecl's configuration was read before the bench could turn its loggers on"
-        );
-        Ok(log)
+        corrmoe_train::device::configure_cubecl(|config| {
+            let (c, t) = (&mut config.compilation.logger, &mut config.autotune.logger);
+            if matches!(c.level, CompilationLogLevel::Disabled) {
+                c.level = CompilationLogLevel::Basic;
+            }
+            if matches!(t.level, AutotuneLogLevel::Disabled) {
+                t.level = AutotuneLogLevel::Minimal;
+            }
+            (c.append, t.append) = (true, true);
+            let made = c.file.is_none() || t.file.is_none();
+            Self {
+                compile: c.file.get_or_insert_with(|| temp.clone()).clone(),
+                tune: t.file.get_or_insert_with(|| temp.clone()).clone(),
+                temp: made.then_some(temp),
+            }
+        })
+        .context("cubecl's configuration was read before the bench could turn its loggers on")
     }
 
     /// Both logs' lengths once they stop growing: cubecl writes compilations from a thread of its

@@ -5,6 +5,10 @@ use corrmoe_config::DeviceSpec;
 
 /// `cpu` is burn's flex backend; `cuda:i` and `wgpu` need builds with those features.
 pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
+    #[cfg(any(feature = "cuda", feature = "wgpu"))]
+    if *spec != DeviceSpec::Cpu {
+        configure_cubecl(|_| ());
+    }
     match spec {
         DeviceSpec::Cpu => Ok(Device::flex()),
         #[cfg(feature = "cuda")]
@@ -24,10 +28,47 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
     }
 }
 
+/// Sets cubecl's configuration, as cubecl itself would read it (`cubecl.toml` in the working
+/// directory or a parent, `CUBECL_*`), with the compiled-kernel cache on: cubecl's default keeps
+/// only autotune results, so every run would compile every kernel again with NVRTC, most of a cold
+/// first step. `edit` changes it further before it is set. cubecl reads its configuration once,
+/// at the first device use: `None` when that has happened (the configuration in force is kept),
+/// else what `edit` returned.
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+pub fn configure_cubecl<T>(
+    edit: impl FnOnce(&mut cubecl_runtime::config::CubeClRuntimeConfig) -> T,
+) -> Option<T> {
+    use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
+    let mut config = CubeClRuntimeConfig::from_current_dir().override_from_env();
+    config.compilation.cache = true;
+    let edited = edit(&mut config);
+    CubeClRuntimeConfig::try_set(config).then_some(edited)
+}
+
 /// A float tensor's values on the host, as f32: one read-back from the device.
 pub fn to_host<const D: usize>(t: Tensor<D>) -> anyhow::Result<Vec<f32>> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec()
         .map_err(|e| anyhow::anyhow!("reading values back from the device: {e:?}"))
+}
+
+#[cfg(all(test, any(feature = "cuda", feature = "wgpu")))]
+mod tests {
+    use super::configure_cubecl;
+    use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
+
+    /// The configuration is set once, before any device use, with the kernel cache on; a later
+    /// call (the device after `bench` set its loggers) keeps it.
+    #[test]
+    fn cubecl_is_configured_once_with_the_kernel_cache_on() {
+        let logged = configure_cubecl(|c| {
+            c.autotune.logger.append = true;
+            c.compilation.cache
+        });
+        assert_eq!(logged, Some(true));
+        assert_eq!(configure_cubecl(|_| ()), None);
+        let config = CubeClRuntimeConfig::get();
+        assert!(config.compilation.cache && config.autotune.logger.append);
+    }
 }
