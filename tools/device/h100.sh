@@ -136,6 +136,10 @@ for stage in "$@"; do
   save_cache
 done
 
+# The table for docs/performance.md (card, cold and warm first step, steady ms/step, peak, PyTorch's
+# modes and the ratio), also in the call's output.
+[ -f "$OUT/corrmoe_bench.txt" ] && python3 tools/device/report.py "$OUT" | tee "$OUT/report.md"
+
 # At most 8 files come back from $OUT: past that, the small ones (text, JSON, logs) go into one
 # results.tar (`tar -xf results.tar` here).
 if [ "$(ls "$OUT" | wc -l)" -gt 8 ]; then
