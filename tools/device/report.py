@@ -50,7 +50,8 @@ def main(d):
         it = None if ms is None else 1e3 / ms
         print(f"| {label} | `{cmd}` | {num(first)}{built} | {num(ms)} | {num(it, '{:.2f}')} | {num(peak, '{:.2f}')} |")
     for m in torch.get("modes", []):
-        label = f"PyTorch {m['mode']}"
+        moe = m.get("config", {}).get("moe_impl")
+        label = f"PyTorch {m['mode']}" + (f" ({moe} MoE)" if moe else "")
         if "error" in m:
             print(f"| {label} | `bench.py --B 32 --N 2000` | skipped: {m['error'][:60]} | | | |")
             continue
