@@ -291,15 +291,7 @@ fn assert_check_passes(mut cmd: std::process::Command) -> String {
 #[cfg(feature = "wgpu")]
 #[test]
 fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
-    let tmp = tempfile::tempdir().unwrap();
-    // cubecl reads cubecl.toml from the working directory: the least autotuning there is (one
-    // sample per candidate, no persistent cache) takes the cold run from 11.5 to 4.5 minutes.
-    std::fs::write(
-        tmp.path().join("cubecl.toml"),
-        "[autotune]\nlevel = \"minimal\"\ndisable_cache = true\n\
-         [autotune.bench]\nmin_samples = 1\nmax_samples = 1\nadaptive = false\n",
-    )
-    .unwrap();
+    let tmp = lavapipe_dir();
     let mut cmd = command(&check_args("wgpu"), tmp.path());
     cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu")
         .env("RUST_LOG", "info");
@@ -310,4 +302,51 @@ fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
             .any(|l| l.contains("cubecl_runtime::tune") && l.contains("Tuning")),
         "no cubecl log record under RUST_LOG=info in\n{text}"
     );
+}
+
+/// A working directory for a cold run over lavapipe. cubecl reads cubecl.toml from it: the least
+/// autotuning there is (one sample per candidate, no persistent cache) takes the cold run of
+/// `check` from 11.5 to 4.5 minutes.
+#[cfg(feature = "wgpu")]
+fn lavapipe_dir() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    std::fs::write(
+        tmp.path().join("cubecl.toml"),
+        "[autotune]\nlevel = \"minimal\"\ndisable_cache = true\n\
+         [autotune.bench]\nmin_samples = 1\nmax_samples = 1\nadaptive = false\n",
+    )
+    .unwrap();
+    tmp
+}
+
+/// A training step at fixed B and N compiles and tunes nothing once warm: otherwise a GPU spends
+/// every step compiling (the sparse dispatch and the host-drawn PMix did, docs/performance.md).
+/// `bench` counts both from cubecl's own logs and fails when a timed step compiled or tuned; the
+/// first step's count shows that the counting works. About 5 minutes on 2 cores.
+#[cfg(feature = "wgpu")]
+#[test]
+fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
+    let tmp = lavapipe_dir();
+    let mut args = vec![
+        "bench", "--device", "wgpu", "--batch", "2", "--n", "64", "--steps", "2", "--warmup", "3",
+    ];
+    for set in TINY_MODEL {
+        args.extend(["--set", set]);
+    }
+    let mut cmd = command(&args, tmp.path());
+    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu");
+    let text = ok(&run(&mut cmd));
+    assert!(
+        text.contains("kernels compiled in timed steps: 0, autotune runs: 0"),
+        "{text}"
+    );
+    let first = text
+        .lines()
+        .find(|l| l.starts_with("bench: train 1/5 (warm-up):"))
+        .unwrap_or_else(|| panic!("no first training step in\n{text}"));
+    let compiled: usize = first
+        .split(", ")
+        .find_map(|p| p.strip_suffix(" kernels compiled")?.parse().ok())
+        .unwrap_or_else(|| panic!("no kernel count in {first}"));
+    assert!(compiled > 100, "{first}");
 }
