@@ -546,3 +546,64 @@ fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
     let e = pose_error(&pose(&pair["ransac_pose"]).expect("a RANSAC pose"), &gt);
     assert!(e.rotation < 2.0 && e.translation < 5.0, "{e:?}");
 }
+
+/// The shipped experiment started from the shipped weights (`train.init`), as a user fine-tunes
+/// the model on their own pairs: `args` are extra `--set` overrides.
+fn fine_tune(dir: &Path, args: &[&str]) -> std::process::Output {
+    let (exp, model) = (repo().join("experiments/synthetic-pretrain.toml"), repo().join(SHIPPED));
+    let init = format!("train.init={:?}", model.to_str().unwrap());
+    let mut all = vec![exp.to_str().unwrap(), "--set", &init];
+    for set in [
+        "run.dir=\"run\"",
+        "data.n=256",
+        "data.synthetic.train_pairs=4",
+        "data.synthetic.val_pairs=2",
+        "train.iterations=2",
+        "train.batch_size=1",
+        "train.log_every=1",
+    ]
+    .iter()
+    .chain(args)
+    {
+        all.extend(["--set", set]);
+    }
+    launch(&all, dir)
+}
+
+#[test]
+fn training_starts_from_the_shipped_weights_when_asked() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = ok(&fine_tune(tmp.path(), &[]));
+    // the digest of the file's parameters as loaded, which the model card names
+    let card = std::fs::read_to_string(repo().join("models/README.md")).unwrap();
+    let card_digest = card
+        .split("param-digest `")
+        .nth(1)
+        .and_then(|s| s.split('`').next())
+        .unwrap();
+    assert!(
+        text.contains(&format!("iteration 1500 (param digest {card_digest})")),
+        "{text}"
+    );
+    // a trained start: a random one's first loss is above 3 on these pairs
+    let first_loss: f64 = text
+        .lines()
+        .find(|l| l.starts_with("iter       1/2"))
+        .and_then(|l| l.split("loss ").nth(1))
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no first loss in\n{text}"));
+    assert!(first_loss < 2.0, "first loss {first_loss}\n{text}");
+    assert!(tmp.path().join("run/checkpoints").is_dir(), "{text}");
+
+    // weights of another network: refused, naming the key, the file and what differs
+    let tmp = tempfile::tempdir().unwrap();
+    let text = failed(&fine_tune(tmp.path(), &["model.width=64"]));
+    assert!(
+        text.contains("error: train.init = ")
+            && text.contains("corrmoe-compact-synthetic.safetensors")
+            && text.contains("keys that differ: model.width"),
+        "{text}"
+    );
+    assert!(!tmp.path().join("run/checkpoints").exists());
+}

@@ -109,8 +109,10 @@ for stage in "$@"; do
       # (latest checkpoint, TensorBoard log, metrics) comes back split into 15 MiB parts
       # (pt.tar.part-*: $OUT takes files of at most 16 MiB); carried as .device/pt/, the next
       # call resumes it (`cat .device/pt/pt.tar.part-* | tar -x`; `export` makes the weights).
+      # A new run starts from the shipped (CPU-trained) weights unless PRETRAIN_INIT is empty.
       rm -rf /tmp/pt && mkdir -p /tmp/pt
-      resume=()
+      init=${PRETRAIN_INIT-models/corrmoe-compact-synthetic.safetensors}
+      resume=(${init:+--set "train.init=\"$init\""})
       if ls .device/pt/pt.tar.part-* >/dev/null 2>&1; then
         cat .device/pt/pt.tar.part-* | tar -x -C /tmp/pt && resume=(--resume)
         echo "resuming from $(ls /tmp/pt/checkpoints)"

@@ -322,6 +322,11 @@ pub struct TrainConfig {
     /// Switch off randomness that depends on batch composition (e.g. PMix), so results do not
     /// depend on how the batch is split over workers.
     pub deterministic: bool,
+    /// Start from a trained model's weights (a `.safetensors` export, a checkpoint, or a run
+    /// directory's latest checkpoint) instead of random ones: fine-tuning. Its model section must
+    /// equal this one; the schedules and Adam start afresh. A resume ignores it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -345,6 +350,7 @@ impl Default for TrainConfig {
             seed: 0,
             log_every: 100,
             deterministic: false,
+            init: None,
         }
     }
 }

@@ -215,6 +215,7 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
     // train
     let t = &e.train;
     positive("train.iterations", t.iterations)?;
+    path_not_empty("train.init", &t.init)?;
     positive("train.batch_size", t.batch_size)?;
     positive_f("train.lr", t.lr)?;
     if !(t.lr_decay > 0.0 && t.lr_decay <= 1.0) {

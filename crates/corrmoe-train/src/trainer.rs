@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{self, Checkpointer, Checkpoints};
 use crate::device::device;
+use crate::export::load_trained;
 use crate::inspect::param_digest;
 use crate::logger::StepLogger;
 use crate::schedule::{PmixSchedule, learning_rate};
@@ -195,7 +196,14 @@ impl Session {
         prepare_run_dir(&exp.run.dir, &resolved, exp, opts.resume, rank)?;
         let device = device(&exp.run.device_spec()?)?;
         device.seed(t.seed);
-        let mut model = CorrMoe::new(&exp.model, &device.clone().autodiff());
+        let resumed_from = opts
+            .resume
+            .then(|| Checkpoints::new(&exp.run.dir, 1).latest())
+            .flatten();
+        let mut model = match (&t.init, &resumed_from) {
+            (Some(init), None) => initial_weights(init, exp, &device, rank)?,
+            _ => CorrMoe::new(&exp.model, &device.clone().autodiff()),
+        };
         if t.deterministic {
             model = model.sample_independent();
         }
@@ -213,10 +221,6 @@ impl Session {
             best: None,
             config: resolved,
         };
-        let resumed_from = opts
-            .resume
-            .then(|| Checkpoints::new(&exp.run.dir, 1).latest())
-            .flatten();
         let mut adam = None;
         if let Some(path) = &resumed_from {
             let ck = checkpoint::load::<TrainerState>(path)?;
@@ -375,17 +379,44 @@ fn check_replicas(s: &mut Session, logger: &StepLogger) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A resume must build the network `saved` (read from `path`) was trained with.
+/// A resume or a start from `train.init` must build the network `saved` (read from `path`) was
+/// trained with.
 fn same_model(saved: &Experiment, exp: &Experiment, path: &Path) -> anyhow::Result<()> {
     let diff = model_diff(&saved.model, &exp.model);
     if !diff.is_empty() {
         bail!(
-            "{}: cannot resume with a different model; changed keys: {}",
+            "{}: holds another model than the experiment's; keys that differ: {}",
             path.display(),
             diff.join(", ")
         );
     }
     Ok(())
+}
+
+/// The weights `train.init` names, for the experiment's network on `device` (with gradients).
+fn initial_weights(
+    path: &Path,
+    exp: &Experiment,
+    device: &Device,
+    rank: usize,
+) -> anyhow::Result<CorrMoe> {
+    let context = || format!("train.init = {:?}", path.display().to_string());
+    let device = device.clone().autodiff();
+    let trained = load_trained(path, false, &device).with_context(context)?;
+    same_model(&trained.experiment, exp, &trained.file).with_context(context)?;
+    // the experiment's network (its expert dispatch, which the file need not share), those weights
+    let model = CorrMoe::new(&exp.model, &device).load_record(trained.model.into_record());
+    if rank == 0 {
+        let iteration = trained
+            .iteration
+            .map_or(String::new(), |i| format!(", iteration {i}"));
+        eprintln!(
+            "corrmoe: weights from {}{iteration} (param digest {})",
+            trained.file.display(),
+            param_digest(&model)
+        );
+    }
+    Ok(model)
 }
 
 /// Apply a model section of a checkpoint.
