@@ -550,7 +550,10 @@ fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
 /// The shipped experiment started from the shipped weights (`train.init`), as a user fine-tunes
 /// the model on their own pairs: `args` are extra `--set` overrides.
 fn fine_tune(dir: &Path, args: &[&str]) -> std::process::Output {
-    let (exp, model) = (repo().join("experiments/synthetic-pretrain.toml"), repo().join(SHIPPED));
+    let (exp, model) = (
+        repo().join("experiments/synthetic-pretrain.toml"),
+        repo().join(SHIPPED),
+    );
     let init = format!("train.init={:?}", model.to_str().unwrap());
     let mut all = vec![exp.to_str().unwrap(), "--set", &init];
     for set in [

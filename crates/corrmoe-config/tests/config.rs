@@ -390,6 +390,7 @@ fn invalid_values_name_the_key() {
             "600000",
         ),
         ("[data]\ntrain = \"\"\n", &[], "data.train", "\"\""),
+        ("[train]\ninit = \"\"\n", &[], "train.init", "\"\""),
         (
             "",
             &["data.synthetic.outlier_ratio=[0.9,0.5]"],
@@ -500,6 +501,7 @@ fn to_toml_round_trips() {
                 "sweep.zip={\"model.width\"=[64,128],\"model.heads\"=[2,4]}",
                 "sweep.seeds=[1,2]",
                 "model.flow_eps=1.5e-7",
+                "train.init=\"runs/a/checkpoints/best.corrmoe\"",
             ])
             .load_str("x.toml", "")
             .unwrap(),
