@@ -112,14 +112,14 @@ for stage in "$@"; do
       # A new run starts from the shipped (CPU-trained) weights unless PRETRAIN_INIT is empty.
       rm -rf /tmp/pt && mkdir -p /tmp/pt
       init=${PRETRAIN_INIT-models/corrmoe-compact-synthetic.safetensors}
-      resume=(${init:+--set "train.init=\"$init\""})
+      start=(${init:+--set "train.init=\"$init\""})
       if ls .device/pt/pt.tar.part-* >/dev/null 2>&1; then
-        cat .device/pt/pt.tar.part-* | tar -x -C /tmp/pt && resume=(--resume)
+        cat .device/pt/pt.tar.part-* | tar -x -C /tmp/pt && start=(--resume)
         echo "resuming from $(ls /tmp/pt/checkpoints)"
       fi
       timeout ${PRETRAIN_LIMIT:-300} $BIN experiments/synthetic-pretrain.toml --device cuda \
         --nproc-per-node 1 --set 'run.dir="/tmp/pt"' --set train.batch_size=${PRETRAIN_BATCH:-16} \
-        --set train.iterations=${PRETRAIN_ITERS:-1500} "${resume[@]}" 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
+        --set train.iterations=${PRETRAIN_ITERS:-1500} "${start[@]}" 2>&1 | tee "$OUT/pretrain.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
       timeout 90 $BIN eval /tmp/pt --data tests/fixtures/realpairs/temple_ring-sift-2000-test.hdf5 \
         --device cuda --ransac --json "$OUT/pretrain_eval.json" 2>&1 | tee -a "$OUT/pretrain.txt" | tail -14
       # The run's own choice (best validation) as weights: best.corrmoe with Adam's state would
