@@ -11,13 +11,6 @@ pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
     LinearConfig::new(cin, cout).init(device)
 }
 
-/// Instance norm without affine parameters over the point axis of `[B, L, C]`: each (sample,
-/// channel) is normalised over its `L` entries with the biased variance, as `InstanceNorm2d`.
-pub fn instance_norm(x: Tensor<3>, eps: f64) -> Tensor<3> {
-    let (var, mean) = x.clone().var_mean_bias(1);
-    (x - mean) / (var + eps).sqrt()
-}
-
 /// Batch norm over every axis but the last (channels-last `BatchNorm2d`).
 ///
 /// Batch statistics are used in a training forward (tensors carry autodiff and the `batch_stats`
@@ -97,6 +90,30 @@ impl BatchNorm {
             + self.beta.val().reshape([1, c, 1])
     }
 
+    /// The batch norm of the instance norm (no affine parameters, as `InstanceNorm2d`: each
+    /// sample and channel normalised over the `L` entries of `x: [B, L, C]` with the biased
+    /// variance and `eps`), as one affine map of `x`. After the instance norm each (sample, channel) has mean 0 and biased variance `v / (v + eps)`,
+    /// so the batch statistics follow from the instance statistics: one reduction over `x`
+    /// instead of two and half the element-wise passes, forward and backward. Every instance
+    /// norm of the network is followed by a batch norm.
+    pub fn forward_instance_normed(&self, x: Tensor<3>, eps: f64) -> Tensor<3> {
+        let [b, l, c] = x.dims();
+        let (var, mean) = x.clone().var_mean_bias(1); // [B,1,C]
+        let inv_std = (var.clone() + eps).sqrt().recip();
+        let (bn_mean, bn_var) = match self.uses_batch_stats(&x) {
+            true => {
+                let bn_var = (var.clone() / (var + eps)).mean_dim(0); // [1,1,C]
+                let zero = Tensor::zeros([c], &x.device());
+                self.track(zero.clone(), bn_var.clone().reshape([c]), b * l);
+                (zero, bn_var.reshape([c]))
+            }
+            false => self.running(&x.device()),
+        };
+        let gain = self.gamma.val() / (bn_var + self.eps).sqrt(); // [C]
+        let shift = self.beta.val() - bn_mean * gain.clone();
+        (x - mean) * (inv_std * gain.reshape([1, 1, c])) + shift.reshape([1, 1, c])
+    }
+
     fn uses_batch_stats<const D: usize>(&self, x: &Tensor<D>) -> bool {
         x.device().is_autodiff() && self.batch_stats.is_enabled()
     }
@@ -150,10 +167,10 @@ impl ResBlock {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let h = self
             .bn1
-            .forward(instance_norm(self.fc1.forward(x.clone()), 1e-5));
+            .forward_instance_normed(self.fc1.forward(x.clone()), 1e-5);
         let h = self
             .bn2
-            .forward(instance_norm(self.fc2.forward(relu(h)), 1e-5));
+            .forward_instance_normed(self.fc2.forward(relu(h)), 1e-5);
         let short = match &self.shortcut {
             Some(fc) => fc.forward(x),
             None => x,
@@ -186,9 +203,9 @@ impl PointCn {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let h = self
             .fc1
-            .forward(gelu(self.bn1.forward(instance_norm(x, 1e-3))));
+            .forward(gelu(self.bn1.forward_instance_normed(x, 1e-3)));
         self.fc2
-            .forward(gelu(self.bn2.forward(instance_norm(h, 1e-3))))
+            .forward(gelu(self.bn2.forward_instance_normed(h, 1e-3)))
     }
 }
 
@@ -209,6 +226,6 @@ impl PreActLinear {
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.fc
-            .forward(relu(self.bn.forward(instance_norm(x, 1e-3))))
+            .forward(relu(self.bn.forward_instance_normed(x, 1e-3)))
     }
 }

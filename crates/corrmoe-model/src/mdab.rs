@@ -7,7 +7,7 @@ use burn::prelude::*;
 use burn::tensor::activation::{gelu, sigmoid};
 
 use crate::knn::gather_neighbours;
-use crate::layers::{BatchNorm, PointCn, instance_norm, linear};
+use crate::layers::{BatchNorm, PointCn, linear};
 
 /// `Linear -> BN -> GELU -> Linear -> BN`: the gate MLP of the three attentions.
 #[derive(Module, Debug)]
@@ -93,7 +93,7 @@ impl Mdab {
         let c = g.dims()[3];
         let g: Tensor<4> = self
             .embed_bn
-            .forward(instance_norm(g.reshape([b, n * k, c]), 1e-5))
+            .forward_instance_normed(g.reshape([b, n * k, c]), 1e-5)
             .reshape([b, n, k, c]);
         // spatial: squeeze channels, MLP across the k slots
         let s = (g.clone().mean_dim(3) + g.clone().max_dim(3)).reshape([b, n, k]);

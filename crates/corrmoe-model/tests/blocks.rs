@@ -395,6 +395,77 @@ fn batch_norm_over_axis_1_equals_channels_last_batch_norm_of_the_transpose() {
 }
 
 #[test]
+fn batch_norm_of_the_instance_norm_in_one_map_equals_the_two_norms() {
+    use burn::module::Param;
+    use corrmoe_model::layers::BatchNorm;
+    let device = Device::flex().autodiff();
+    let (b, l, c, eps) = (3, 11, 5, 1e-3);
+    let instance_norm = |x: Tensor<3>| {
+        let (var, mean) = x.clone().var_mean_bias(1);
+        (x - mean) / (var + eps).sqrt()
+    };
+    let with_affine = |seed| {
+        let mut bn = BatchNorm::new(c, &device);
+        bn.gamma = Param::from_tensor(
+            Tensor::<1>::from_data(TensorData::new(random(seed, c), [c]), &device) + 1.0,
+        );
+        bn.beta = Param::from_tensor(Tensor::<1>::from_data(
+            TensorData::new(random(seed + 1, c), [c]),
+            &device,
+        ));
+        bn
+    };
+    let (fused, pair) = (with_affine(7), with_affine(7));
+    // per-channel scales far apart, so that `eps` matters for some (sample, channel)
+    let scale = Tensor::<1>::from_floats([1e-2, 0.1, 1.0, 3.0, 30.0], &device).reshape([1, 1, c]);
+    let x = tensor3(&random(6, b * l * c), [b, l, c], &device) * scale;
+    let x = x.detach().require_grad();
+    let weights = tensor3(&random(8, b * l * c), [b, l, c], &device);
+    let got = fused.forward_instance_normed(x.clone(), eps);
+    let want = pair.forward(instance_norm(x.clone()));
+    assert_close(
+        "training",
+        &values(got.clone()),
+        &values(want.clone()),
+        1e-4,
+    );
+    let grads_got = (got * weights.clone()).sum().backward();
+    let grads_want = (want * weights).sum().backward();
+    let grad = |t: &Tensor<1>, g| values(t.grad(g).unwrap());
+    assert_close(
+        "d/dx",
+        &values(x.grad(&grads_got).unwrap()),
+        &values(x.grad(&grads_want).unwrap()),
+        1e-3,
+    );
+    for (name, got, want) in [
+        ("d/dgamma", &fused.gamma, &pair.gamma),
+        ("d/dbeta", &fused.beta, &pair.beta),
+    ] {
+        assert_close(
+            name,
+            &grad(&got.val(), &grads_got),
+            &grad(&want.val(), &grads_want),
+            1e-4,
+        );
+    }
+    let running = |bn: &BatchNorm| {
+        values(Tensor::cat(
+            vec![bn.running_mean.value_sync(), bn.running_var.value_sync()],
+            0,
+        ))
+    };
+    assert_close("running estimates", &running(&fused), &running(&pair), 1e-5);
+    let x = x.inner();
+    assert_close(
+        "evaluation",
+        &values(fused.valid().forward_instance_normed(x.clone(), eps)),
+        &values(pair.valid().forward(instance_norm(x))),
+        1e-4,
+    );
+}
+
+#[test]
 fn the_pruning_ranks_like_a_stable_descending_sort_on_the_host() {
     let device = Device::flex();
     let (b, n, keep) = (3, 64, 20);
