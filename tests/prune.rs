@@ -220,6 +220,24 @@ fn pruning_the_fixture_gives_evals_numbers() {
     // pairs of equal N ran batched, yet agree with eval's one-at-a-time pass
     ns.sort();
     assert!(ns.windows(2).any(|w| w[0] == w[1]), "{ns:?}");
+    // `--seed` draws other RANSAC samples; the network's own pose does not depend on it
+    ok(&launch(
+        &[
+            "eval", run, "--data", data, "--json", "s.json", "--ransac", "--seed", "1",
+        ],
+        tmp.path(),
+    ));
+    let reseeded = read_json(&tmp.path().join("s.json"));
+    let paths = |v: &serde_json::Value, key: &str| -> Vec<String> {
+        let pairs = v["per_pair"].as_array().unwrap();
+        pairs.iter().map(|p| p[key].to_string()).collect()
+    };
+    assert_eq!(paths(&reseeded, "direct"), paths(&e, "direct"));
+    assert_ne!(
+        paths(&reseeded, "ransac"),
+        paths(&e, "ransac"),
+        "--seed 1 gave seed 0's RANSAC poses on every pair"
+    );
 }
 
 /// `x = K x_n` for `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.

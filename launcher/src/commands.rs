@@ -135,7 +135,8 @@ pub struct EvalArgs {
     /// Device for the network: `cpu`, `cuda`, `cuda:<i>`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Seed of the robust estimator.
+    /// Seed of the robust estimator: the baseline's, or `--ransac`'s (each pair then draws from
+    /// its own seed derived from this one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -148,7 +149,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             }
             let cfg = corrmoe_config::EvalConfig::default();
             let pairs = EvalPairs::new(Source::dump(&args.data, 8)?, 2)?;
-            eval::evaluate(pairs, &cfg, false, |b| {
+            eval::evaluate(pairs, &cfg, None, |b| {
                 eval::ransac_baseline(b, &cfg, args.seed)
             })?
             .labelled("ransac-baseline", &args.data)
@@ -163,7 +164,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 Some(it) => format!("corrmoe@{it}"),
                 None => format!("corrmoe:{}", trained.file.display()),
             };
-            eval::evaluate(pairs, &exp.eval, args.ransac, |b| predict(&model, b, &dev))?
+            let ransac = args.ransac.then_some(args.seed);
+            eval::evaluate(pairs, &exp.eval, ransac, |b| predict(&model, b, &dev))?
                 .labelled(&label, &args.data)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),

@@ -153,11 +153,12 @@ pub struct Evaluation {
 /// Runs `predict` on every pair and scores it (see the module docs). Data and prediction errors
 /// stop the pass and name the pair; a pair whose pose cannot be recovered is a failure (∞ error),
 /// not an error. `method` and `data` of the result are empty: set them with
-/// [`Evaluation::labelled`].
+/// [`Evaluation::labelled`]. `ransac: Some(seed)` adds the RANSAC pose path, its sampler seeded
+/// per pair by [`pair_seed`].
 pub fn evaluate(
     pairs: impl Iterator<Item = corrmoe_data::Result<EvalItem>>,
     cfg: &EvalConfig,
-    ransac: bool,
+    ransac: Option<u64>,
     mut predict: impl FnMut(&Batch) -> Result<Prediction>,
 ) -> Result<Evaluation> {
     let mut acc_direct = MetricsAccumulator::new();
@@ -191,7 +192,7 @@ pub fn evaluate(
         method: String::new(),
         data: String::new(),
         direct: block(&acc_direct),
-        ransac: ransac.then(|| block(&acc_ransac)),
+        ransac: ransac.map(|_| block(&acc_ransac)),
         thresholds_deg: THRESHOLDS_DEG,
         eval: cfg.clone(),
         per_pair,
@@ -200,7 +201,7 @@ pub fn evaluate(
 
 /// The classical pipeline on all matches, no network: the robust estimator's `Ê` (threshold,
 /// confidence and iterations from `cfg`, sampler seeded with `seed`) and `ŷ` = symmetric
-/// epipolar distance under it. `evaluate(pairs, cfg, false, |b| ransac_baseline(b, cfg, seed))`
+/// epipolar distance under it. `evaluate(pairs, cfg, None, |b| ransac_baseline(b, cfg, seed))`
 /// then scores it exactly as a network is scored.
 ///
 /// The baseline's pose is therefore the direct path's: `recover_pose` under the RANSAC `Ê` on
@@ -217,8 +218,8 @@ pub fn ransac_baseline(batch: &Batch, cfg: &EvalConfig, seed: u64) -> Result<Pre
     }
 }
 
-/// The robust estimator's settings from `cfg`, its sampler seeded with `seed` (the pair's
-/// position in the pass, so a rerun reproduces the numbers).
+/// The robust estimator's settings from `cfg`, its sampler seeded with `seed` (see
+/// [`pair_seed`]).
 pub fn ransac_params(cfg: &EvalConfig, seed: u64) -> RansacParams {
     RansacParams {
         threshold: cfg.ransac_threshold,
@@ -227,6 +228,13 @@ pub fn ransac_params(cfg: &EvalConfig, seed: u64) -> RansacParams {
         seed,
         ..RansacParams::default()
     }
+}
+
+/// The sampler seed of the pair at `index` of a pass under the user's `seed`: distinct for every
+/// pair and seed, so a rerun reproduces the numbers and another `seed` draws other samples
+/// (the RANSAC AUC of a few dozen pairs moves by points between seeds). Seed 0 gives `index`.
+pub fn pair_seed(seed: u64, index: usize) -> u64 {
+    (seed << 32).wrapping_add(index as u64)
 }
 
 fn pair_label(index: usize, item: &EvalItem) -> String {
@@ -339,7 +347,7 @@ fn score_pair(
     item: &EvalItem,
     pred: &Prediction,
     cfg: &EvalConfig,
-    ransac: bool,
+    ransac: Option<u64>,
 ) -> Result<PairResult> {
     let batch = &item.batch;
     let (p1, p2) = points(batch)?;
@@ -358,8 +366,8 @@ fn score_pair(
     let mask = predicted_inliers(&pred.y_hat, cfg.pose_threshold);
     let e = pred.essential();
     let direct = pair_pose(direct_pose(&e, &p1, &p2, &mask), &gt);
-    let ransac = ransac.then(|| {
-        let params = ransac_params(cfg, index as u64);
+    let ransac = ransac.map(|seed| {
+        let params = ransac_params(cfg, pair_seed(seed, index));
         pair_pose(ransac_pose(&p1, &p2, &mask, &params), &gt)
     });
     let pr = precision_recall(&pred.y_hat, &batch.ys, cfg.inlier_threshold);

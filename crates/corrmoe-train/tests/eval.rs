@@ -73,7 +73,7 @@ fn ransac_baseline_on_the_real_fixture_is_within_3_auc20_points_of_opencv() {
     let cfg = EvalConfig::default();
     let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
     let start = Instant::now();
-    let ev = evaluate(pairs, &cfg, false, |b| ransac_baseline(b, &cfg, 0))
+    let ev = evaluate(pairs, &cfg, None, |b| ransac_baseline(b, &cfg, 0))
         .unwrap()
         .labelled("ransac-baseline", &data);
     let elapsed = start.elapsed();
@@ -120,7 +120,7 @@ fn ransac_baseline_on_the_real_fixture_is_within_3_auc20_points_of_opencv() {
 #[test]
 fn gt_essential_gives_zero_pose_error_and_perfect_labels() {
     let cfg = EvalConfig::default();
-    let ev = evaluate(synthetic_pairs(6, 400, 3), &cfg, true, gt_predictor).unwrap();
+    let ev = evaluate(synthetic_pairs(6, 400, 3), &cfg, Some(0), gt_predictor).unwrap();
     assert_eq!(ev.direct.overall.pairs, 6);
     for p in &ev.per_pair {
         assert!(p.direct.max() < 0.01, "pair {}: {:?}", p.index, p.direct);
@@ -191,7 +191,7 @@ fn the_direct_path_with_the_true_labels_as_weights_recovers_the_pose() {
         };
         let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
         let pairs = EvalPairs::new(source, 2).unwrap();
-        let ev = evaluate(pairs, &cfg, false, |b| weights_on_labels(b, 1e-4)).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| weights_on_labels(b, 1e-4)).unwrap();
         for p in &ev.per_pair {
             assert!(
                 p.direct.max() < 3.0,
@@ -210,7 +210,7 @@ fn the_direct_path_with_the_true_labels_as_weights_recovers_the_pose() {
 fn labels_as_predictions_score_perfect_precision_recall() {
     // A method predicting exactly the GT distances: P = R = F = 100 however E is chosen.
     let cfg = EvalConfig::default();
-    let ev = evaluate(synthetic_pairs(3, 200, 5), &cfg, false, |b: &Batch| {
+    let ev = evaluate(synthetic_pairs(3, 200, 5), &cfg, None, |b: &Batch| {
         let mut p = gt_predictor(b)?;
         p.y_hat = b.ys.clone();
         Ok(p)
@@ -223,9 +223,22 @@ fn labels_as_predictions_score_perfect_precision_recall() {
 }
 
 #[test]
+fn the_ransac_seed_reproduces_its_numbers_and_another_draws_other_samples() {
+    let cfg = EvalConfig::default();
+    let run = |seed| evaluate(synthetic_pairs(4, 400, 3), &cfg, Some(seed), gt_predictor).unwrap();
+    let poses =
+        |ev: &Evaluation| -> Vec<_> { ev.per_pair.iter().map(|p| p.ransac.unwrap()).collect() };
+    let (first, again, other) = (run(0), run(0), run(1));
+    assert_eq!(poses(&first), poses(&again));
+    assert_ne!(poses(&first), poses(&other), "seed 1 drew seed 0's samples");
+    let direct = |ev: &Evaluation| -> Vec<_> { ev.per_pair.iter().map(|p| p.direct).collect() };
+    assert_eq!(direct(&first), direct(&other));
+}
+
+#[test]
 fn failed_predictions_count_as_infinite_errors() {
     let cfg = EvalConfig::default();
-    let ev = evaluate(synthetic_pairs(4, 100, 7), &cfg, true, |b: &Batch| {
+    let ev = evaluate(synthetic_pairs(4, 100, 7), &cfg, Some(0), |b: &Batch| {
         Ok(Prediction::failure(b.n))
     })
     .unwrap();
@@ -238,7 +251,7 @@ fn failed_predictions_count_as_infinite_errors() {
     assert_eq!(ev.ransac.unwrap().overall.map, [0.0; 3]);
 
     // Fewer than 5 masked points: the RANSAC path fails, the direct path still runs.
-    let ev = evaluate(synthetic_pairs(2, 100, 7), &cfg, true, |b: &Batch| {
+    let ev = evaluate(synthetic_pairs(2, 100, 7), &cfg, Some(0), |b: &Batch| {
         let mut p = gt_predictor(b)?;
         let keep: Vec<usize> = (0..b.n).filter(|&i| b.ys[i] < 1e-6).take(4).collect();
         for (i, y) in p.y_hat.iter_mut().enumerate() {
@@ -259,7 +272,7 @@ fn failed_predictions_count_as_infinite_errors() {
 #[test]
 fn errors_name_the_pair() {
     let cfg = EvalConfig::default();
-    let err = evaluate(synthetic_pairs(2, 50, 1), &cfg, false, |b: &Batch| {
+    let err = evaluate(synthetic_pairs(2, 50, 1), &cfg, None, |b: &Batch| {
         let mut p = gt_predictor(b)?;
         p.y_hat.pop();
         Ok(p)
@@ -269,7 +282,7 @@ fn errors_name_the_pair() {
     assert!(msg.contains("evaluation pair 0 (seed1/pair0)"), "{msg}");
     assert!(msg.contains("49 distances for 50"), "{msg}");
 
-    let err = evaluate(synthetic_pairs(3, 50, 1), &cfg, false, |b: &Batch| {
+    let err = evaluate(synthetic_pairs(3, 50, 1), &cfg, None, |b: &Batch| {
         anyhow::ensure!(b.indices[0] != 2, "model blew up");
         gt_predictor(b)
     })
@@ -284,7 +297,7 @@ fn errors_name_the_pair() {
 #[test]
 fn json_has_the_required_keys_and_is_written_atomically() {
     let cfg = EvalConfig::default();
-    let ev = evaluate(synthetic_pairs(3, 100, 9), &cfg, true, |b: &Batch| {
+    let ev = evaluate(synthetic_pairs(3, 100, 9), &cfg, Some(0), |b: &Batch| {
         // One failure so that `null` errors are exercised.
         if b.indices[0] == 1 {
             Ok(Prediction::failure(b.n))
@@ -364,7 +377,7 @@ fn json_has_the_required_keys_and_is_written_atomically() {
     assert_eq!(back.eval, ev.eval);
 
     // Without RANSAC the key is there and null.
-    let plain = evaluate(synthetic_pairs(1, 50, 9), &cfg, false, gt_predictor).unwrap();
+    let plain = evaluate(synthetic_pairs(1, 50, 9), &cfg, None, gt_predictor).unwrap();
     plain.write_json(&path).unwrap();
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     assert!(v.as_object().unwrap().contains_key("ransac") && v["ransac"].is_null());
@@ -387,7 +400,7 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
     let cfg = EvalConfig::default();
     let auc = |threshold: f64| {
         let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
-        let ev = evaluate(pairs, &cfg, false, |b| weights_on_labels(b, threshold)).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| weights_on_labels(b, threshold)).unwrap();
         ev.direct.overall.auc
     };
     let (loose, tight, opencv) = (auc(1e-4), auc(1e-6), opencv_all_auc());
