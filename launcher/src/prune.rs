@@ -190,7 +190,8 @@ pub fn prune(
                 let pose_mask = eval::predicted_inliers(&y_hat, cfg.pose_threshold);
                 let pose = eval::direct_pose(&e, &p1, &p2, &pose_mask);
                 let ransac = ransac.then(|| {
-                    let params = eval::ransac_params(cfg, p.index as u64);
+                    // eval's default seed: the same pose as `eval --ransac`
+                    let params = eval::ransac_params(cfg, eval::pair_seed(0, p.index));
                     eval::ransac_pose(&p1, &p2, &pose_mask, &params)
                 });
                 out[i] = Some(Pruned {

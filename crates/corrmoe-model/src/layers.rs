@@ -92,10 +92,11 @@ impl BatchNorm {
 
     /// The batch norm of the instance norm (no affine parameters, as `InstanceNorm2d`: each
     /// sample and channel normalised over the `L` entries of `x: [B, L, C]` with the biased
-    /// variance and `eps`), as one affine map of `x`. After the instance norm each (sample, channel) has mean 0 and biased variance `v / (v + eps)`,
-    /// so the batch statistics follow from the instance statistics: one reduction over `x`
-    /// instead of two and half the element-wise passes, forward and backward. Every instance
-    /// norm of the network is followed by a batch norm.
+    /// variance and `eps`), as one affine map of `x`. After the instance norm each (sample,
+    /// channel) has mean 0 and biased variance `v / (v + eps)`, so the batch statistics follow
+    /// from the instance statistics: one reduction over `x` instead of two and half the
+    /// element-wise passes, forward and backward. Every instance norm of the network is
+    /// followed by a batch norm.
     pub fn forward_instance_normed(&self, x: Tensor<3>, eps: f64) -> Tensor<3> {
         let [b, l, c] = x.dims();
         let (var, mean) = x.clone().var_mean_bias(1); // [B,1,C]
