@@ -13,7 +13,42 @@ pub fn knn_indices(x: Tensor<3>, k: usize) -> Tensor<3, Int> {
     // wrongly when `s` enters one fused kernel both plain and transposed (the GPU's kNN graphs
     // were wrong; `corrmoe-launch check --device cuda` compares with the CPU).
     let neg_dist = inner * 2.0 - sq.clone() - sq.reshape([b, 1, n]);
+    if neg_dist.device().without_autodiff() == Device::flex() {
+        return top_k_by_selection(neg_dist, k);
+    }
     neg_dist.topk_with_indices(k, 2).1
+}
+
+/// Indices of the `k` largest entries of each row of `scores: [B, N, M]`, largest first (by
+/// `total_cmp`; ties: lower index first), on the host: one pass over each row that keeps the
+/// `k` best so far. burn-flex's top-k sorts every whole row, three quarters of the kNN's time
+/// on the CPU, where the rows are in host memory anyway; the cubecl backends have a top-k
+/// reduction of their own.
+fn top_k_by_selection(scores: Tensor<3>, k: usize) -> Tensor<3, Int> {
+    use std::cmp::Ordering::{Greater, Less};
+    let [b, n, m] = scores.dims();
+    assert!(0 < k && k <= m, "kNN with k = {k} of {m} points");
+    let device = scores.device();
+    let values: Vec<f32> = scores
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec()
+        .expect("distances are floats");
+    let mut picked = Vec::with_capacity(b * n * k);
+    let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
+    for row in values.chunks_exact(m) {
+        best.clear();
+        for (j, &v) in row.iter().enumerate() {
+            if best.len() == k && v.total_cmp(&best[k - 1].0) != Greater {
+                continue;
+            }
+            let at = best.partition_point(|(u, _)| u.total_cmp(&v) != Less);
+            best.insert(at, (v, j));
+            best.truncate(k);
+        }
+        picked.extend(best.iter().map(|&(_, j)| j as i64));
+    }
+    Tensor::from_data(TensorData::new(picked, [b, n, k]), &device)
 }
 
 /// Rows of `x: [B, N, C]` at `idx: [B, N, k]` (indices within each sample): `[B, N, k, C]`.

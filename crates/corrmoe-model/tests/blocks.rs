@@ -30,8 +30,10 @@ fn random(seed: u64, len: usize) -> Vec<f32> {
 #[test]
 fn knn_equals_brute_force() {
     let device = Device::flex();
+    // point 7 of sample 0 repeats point 3: the tie goes to the lower index
     let (b, n, c, k) = (2, 40, 5, 9);
-    let x = random(1, b * n * c);
+    let mut x = random(1, b * n * c);
+    x.copy_within(3 * c..4 * c, 7 * c);
     let idx: Vec<i64> = knn_indices(tensor3(&x, [b, n, c], &device), k)
         .into_data()
         .convert::<i64>()
@@ -53,7 +55,8 @@ fn knn_equals_brute_force() {
                 &want[..],
                 "point {i} of sample {s}"
             );
-            assert_eq!(want[0], i as i64, "self is the nearest");
+            let nearest = if s == 0 && i == 7 { 3 } else { i as i64 };
+            assert_eq!(want[0], nearest, "self (or its lower-index copy) is the nearest");
         }
     }
 }
