@@ -56,7 +56,10 @@ fn knn_equals_brute_force() {
                 "point {i} of sample {s}"
             );
             let nearest = if s == 0 && i == 7 { 3 } else { i as i64 };
-            assert_eq!(want[0], nearest, "self (or its lower-index copy) is the nearest");
+            assert_eq!(
+                want[0], nearest,
+                "self (or its lower-index copy) is the nearest"
+            );
         }
     }
 }
