@@ -86,7 +86,7 @@ for stage in "$@"; do
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
     torch)
       PYTHONUNBUFFERED=1 timeout $((${TORCH_BUDGET:-500} + 30)) python3 .device/torch-ref/bench.py \
-        --B 32 --N 2000 --modes "${TORCH_MODES:-eager,tf32,compile,bf16}" --steps 20 \
+        --B 32 --N 2000 --modes "${TORCH_MODES:-tf32,compile,eager,bf16}" --steps 20 \
         --budget_s "${TORCH_BUDGET:-500}" --json "$OUT/torch_bench.json" 2>&1 | tee "$OUT/torch_bench.txt" ;;
     nccl)
       # The same 30 iterations in one process (no collective) and as a world of one through NCCL.
