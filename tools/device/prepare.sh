@@ -10,7 +10,8 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target-cuda}"
 cargo build --release -p corrmoe-launch --features cuda
 bin="$CARGO_TARGET_DIR/release/corrmoe-launch"
 mkdir -p .device/bin .device/lib
-xz -T2 -6 -c "$bin" > .device/bin/corrmoe-launch.xz
+xz -T2 -6 -c "$bin" > .device/bin/corrmoe-launch.xz.tmp
+mv .device/bin/corrmoe-launch.xz.tmp .device/bin/corrmoe-launch.xz
 # The C runtime is the device's own; everything else the binary links (libhdf5 and its needs) travels.
 cp -L $(ldd "$bin" | awk '/=>/ {print $3}' | grep -v -E '/lib(c|m|gcc_s|pthread|dl|rt|resolv)\.so') .device/lib/
 rm -rf .device/torch-ref && cp -r ../shared/tools/torch-ref .device/torch-ref
