@@ -3,7 +3,7 @@
 # Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm sparse base profile phases torch train pretrain nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
-# .device/torch-ref (all git-ignored, carried). Results go to $OUT.
+# .device/torch-ref (all git-ignored, carried; tools/device/prepare.sh makes them). Results go to $OUT.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
