@@ -9,6 +9,7 @@
 
 pub mod eight_point;
 pub mod flow_attention;
+pub mod gelu;
 pub mod knn;
 pub mod layers;
 pub mod mdab;

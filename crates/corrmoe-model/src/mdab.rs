@@ -4,8 +4,9 @@
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::prelude::*;
-use burn::tensor::activation::{gelu, sigmoid};
+use burn::tensor::activation::sigmoid;
 
+use crate::gelu::gelu;
 use crate::knn::gather_neighbours;
 use crate::layers::{BatchNorm, PointCn, linear};
 

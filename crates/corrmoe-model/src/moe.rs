@@ -5,9 +5,10 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::prelude::*;
 use burn::tensor::IndexingUpdateOp;
-use burn::tensor::activation::{gelu, softmax};
+use burn::tensor::activation::softmax;
 
 use crate::flow_attention::FlowAttention;
+use crate::gelu::gelu;
 use crate::layers::linear;
 use corrmoe_config::{Dispatch, Gate, ModelConfig};
 

@@ -6,6 +6,7 @@ use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
 use corrmoe_model::flow_attention::FlowAttention;
+use corrmoe_model::gelu::gelu;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
 use corrmoe_model::mdab::Mdab;
 use corrmoe_model::moe::{Moe, dense_dispatch};
@@ -514,4 +515,45 @@ fn auto_dispatch_is_sparse_on_the_cpu_and_the_explicit_choices_hold() {
         assert!(!dense_dispatch(Dispatch::Sparse, &device));
         assert!(dense_dispatch(Dispatch::Dense, &device));
     }
+}
+
+#[test]
+fn gelu_is_the_exact_form_with_its_derivative() {
+    // against x Φ(x) and Φ(x) + x φ(x) in f64 (libm's erfc keeps the left tail), on the CPU
+    // kernel with and without autodiff, through a transposed (strided) input
+    let (rows, cols) = (200, 121);
+    let xs: Vec<f32> = (0..rows * cols)
+        .map(|i| -12.0 + 24.0 * i as f32 / (rows * cols - 1) as f32)
+        .collect();
+    let device = Device::flex().autodiff();
+    let x = tensor2(&xs, [cols, rows], &device).require_grad();
+    let y = gelu(x.clone().transpose());
+    let dy = random(9, rows * cols);
+    let grads = (y.clone() * tensor2(&dy, [rows, cols], &device))
+        .sum()
+        .backward();
+    let y = values(y.transpose());
+    let dx = values(x.grad(&grads).unwrap());
+    let plain = values(gelu(tensor2(&xs, [cols, rows], &Device::flex())));
+    let (mut worst_y, mut worst_dx) = (0f64, 0f64);
+    for (i, &x) in xs.iter().enumerate() {
+        let x = f64::from(x);
+        let phi = 0.5 * libm::erfc(-x / std::f64::consts::SQRT_2);
+        let density = (-0.5 * x * x).exp() / (2.0 * std::f64::consts::PI).sqrt();
+        // a few ulps, and f32 rounds x² (relative 6e-8), which e^(-x²/2) makes x² 3e-8 relative
+        let tol = 5e-7 * (1.0 + x * x);
+        let y_err = (f64::from(y[i]) - x * phi).abs() / (x * phi).abs().max(1e-30);
+        let dx_want = f64::from(dy[(i % rows) * cols + i / rows]) * (phi + x * density);
+        let dx_err = (f64::from(dx[i]) - dx_want).abs();
+        assert!(y_err < tol, "gelu({x}) = {} vs {}", y[i], x * phi);
+        assert!(dx_err < 1e-6, "gelu'({x}): {} vs {dx_want}", dx[i]);
+        assert_eq!(
+            plain[i].to_bits(),
+            y[i].to_bits(),
+            "gelu({x}) without autodiff"
+        );
+        worst_y = worst_y.max(y_err);
+        worst_dx = worst_dx.max(dx_err);
+    }
+    println!("gelu: worst relative error {worst_y:e}, derivative's absolute error {worst_dx:e}");
 }
