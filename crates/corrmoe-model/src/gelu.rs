@@ -41,13 +41,19 @@ pub trait GeluOps: Backend {
 
 impl GeluOps for Flex {
     fn gelu_exact(x: FlexTensor) -> FlexTensor {
-        map_f32(&[x], |[x]| x * cdf(x).0)
+        map_f32(&[x], |out, [xs]| {
+            for (y, &x) in out.iter_mut().zip(xs) {
+                *y = x * cdf(x);
+            }
+        })
     }
 
     fn gelu_exact_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        map_f32(&[x, grad], |[x, g]| {
-            let (phi, gauss) = cdf(x);
-            g * (phi + x * FRAC_1_SQRT_2PI * gauss)
+        map_f32(&[x, grad], |out, [xs, gs]| {
+            for ((y, &x), &g) in out.iter_mut().zip(xs).zip(gs) {
+                let density = FRAC_1_SQRT_2PI * exp(-0.5 * x * x);
+                *y = g * (cdf(x) + x * density);
+            }
         })
     }
 }
@@ -84,11 +90,11 @@ impl<B: Backend + GeluOps, C: CheckpointStrategy> GeluOps for Autodiff<B, C> {
 
 const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
 
-/// `f` applied element-wise to same-shaped f32 tensors, into a fresh contiguous tensor; chunks of
-/// 16 Ki elements go to rayon's threads.
+/// A fresh contiguous f32 tensor shaped as the inputs, written by `f` one chunk of 16 Ki
+/// elements at a time (the same range of every input beside it) on rayon's threads.
 fn map_f32<const N: usize>(
     inputs: &[FlexTensor; N],
-    f: impl Fn([f32; N]) -> f32 + Sync,
+    f: impl Fn(&mut [f32], [&[f32]; N]) + Sync,
 ) -> FlexTensor {
     const CHUNK: usize = 1 << 14;
     let shape = inputs[0].layout().shape().clone();
@@ -101,17 +107,14 @@ fn map_f32<const N: usize>(
         .enumerate()
         .for_each(|(i, chunk)| {
             let start = i * CHUNK;
-            let ins = slices.map(|s| &s[start..start + chunk.len()]);
-            for (j, y) in chunk.iter_mut().enumerate() {
-                *y = f(ins.map(|s| s[j]));
-            }
+            f(chunk, slices.map(|s| &s[start..start + chunk.len()]));
         });
     FlexTensor::from_data(TensorData::new(out, shape))
 }
 
-/// `(Φ(x), exp(-x²/2))` in f32, branch-free but for one select, so that loops over it vectorise.
+/// `Φ(x)` in f32, branch-free but for one select, so that loops over it vectorise.
 #[inline(always)]
-fn cdf(x: f32) -> (f32, f32) {
+fn cdf(x: f32) -> f32 {
     // Φ(x) = erfc(-x/√2)/2; erfc(z) = t exp(-z² + P(t)), t = 1/(1 + z/2) for z ≥ 0.
     const P: [f32; 10] = [
         -1.265_512_2,
@@ -128,21 +131,31 @@ fn cdf(x: f32) -> (f32, f32) {
     let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
     let t = 1.0 / (1.0 + 0.5 * z);
     let p = P.iter().rev().fold(0.0, |acc, &c| acc * t + c);
-    let gauss = exp_nonpositive(-z * z);
-    let tail = 0.5 * t * exp_nonpositive(p) * gauss;
-    (if x >= 0.0 { 1.0 - tail } else { tail }, gauss)
+    let tail = 0.5 * t * exp(p - z * z);
+    if x >= 0.0 { 1.0 - tail } else { tail }
 }
 
-/// `e^y` for `y ≤ 0` (flushed to 0 below -87): `2^n e^r` with `|r| ≤ ln 2 / 2` and a degree-7
+/// `e^y` for `y < 88` (flushed to 0 below -87): `2^n e^r` with `|r| ≤ ln 2 / 2` and a degree-7
 /// Taylor polynomial (error below 6e-9 relative), built from the bits so that it vectorises.
 #[inline(always)]
-fn exp_nonpositive(y: f32) -> f32 {
+fn exp(y: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer.
     let y = y.max(-87.0);
     let n = (y * std::f32::consts::LOG2_E + ROUND) - ROUND;
     let r = (y - n * LN2_HI) - n * LN2_LO;
-    let taylor = (1..=7).rev().fold(1.0, |acc, k| 1.0 + acc * r / k as f32);
-    taylor * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    const INV_FACTORIAL: [f32; 8] = [
+        1.0,
+        1.0,
+        1.0 / 2.0,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+        1.0 / 5040.0,
+    ];
+    let taylor = INV_FACTORIAL.iter().rev().fold(0.0, |acc, &c| acc * r + c);
+    // wrapping: an overflow check (debug builds) would keep the loop from vectorising
+    taylor * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
 }
