@@ -1,9 +1,10 @@
 //! Exact GELU, `x Φ(x)`, with a fast CPU kernel.
 //!
 //! burn-flex evaluates GELU and its derivative one element at a time on one thread through libm's
-//! scalar `erff`: about a tenth of a CPU training step. On the flex backend [`gelu`] runs instead
-//! a branch-free form that the compiler vectorises, split over rayon's threads; the cubecl
-//! backends keep burn's own GELU, which their fusion merges with its neighbours.
+//! scalar `erff`. On the flex backend [`gelu`] runs instead a branch-free form that the compiler
+//! vectorises, split over rayon's threads (the CPU training step became 13-32 % faster:
+//! docs/performance.md); the cubecl backends keep burn's own GELU, which their fusion merges with
+//! its neighbours.
 //!
 //! `Φ` comes from `erfc` (Numerical Recipes' Chebyshev fit, relative error below 1.2e-7 at every
 //! argument), so the left tail keeps its relative precision where `1 + erf` cancels to zero.

@@ -1,11 +1,12 @@
 //! Channels-last building blocks shared by every part of the network: batch norm, instance norm,
 //! the CLNet ResBlock and the PointCN body (spec 2.1).
 
-use crate::gelu::gelu;
 use burn::module::{Flag, Module, Param, RunningState};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
+
+use crate::gelu::gelu;
 
 /// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
 pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
