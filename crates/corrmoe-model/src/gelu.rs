@@ -30,11 +30,9 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// The operation and its derivative, for the backends that have a kernel of their own.
 #[backend_extension(Flex, Autodiff)]
 pub trait GeluOps: Backend {
-    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(x)
-    }
+    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
-    /// `grad * d/dx gelu(x)`.
+    /// `grad * d/dx gelu(x)` (by default burn's, which Autodiff differentiates again).
     fn gelu_exact_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
         Self::gelu_backward(x, grad)
     }
