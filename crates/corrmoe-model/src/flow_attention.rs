@@ -6,6 +6,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::{sigmoid, softmax};
 
+use crate::affine::apply;
 use crate::layers::linear;
 
 #[derive(Module, Debug)]
@@ -36,9 +37,9 @@ impl FlowAttention {
         let [b, n, d] = x.dims();
         let (h, eps) = (self.heads, self.eps);
         let split = |t: Tensor<3>| -> Tensor<4> { t.reshape([b, n, h, d / h]).swap_dims(1, 2) };
-        let q = sigmoid(split(self.q.forward(x.clone()))); // [B,H,N,dh]
-        let k = sigmoid(split(self.k.forward(x.clone())));
-        let v = split(self.v.forward(x));
+        let q = sigmoid(split(apply(&self.q, x.clone()))); // [B,H,N,dh]
+        let k = sigmoid(split(apply(&self.k, x.clone())));
+        let v = split(apply(&self.v, x));
         // <a_i + eps, s + eps> over the head dimension, for every token i: [B,H,N,1]
         let dot = |a: &Tensor<4>, s: Tensor<4>| ((a.clone() + eps) * (s + eps)).sum_dim(3);
         let sink_in = dot(&q, k.clone().sum_dim(2)).recip();
@@ -49,6 +50,6 @@ impl FlowAttention {
         let comp = softmax(cons_src, 2) * n as f64;
         let kv = k.swap_dims(2, 3).matmul(v * comp); // [B,H,dh,dh]
         let y = (q * sink_in).matmul(kv) * alloc; // [B,H,N,dh]
-        self.o.forward(y.swap_dims(1, 2).reshape([b, n, d]))
+        apply(&self.o, y.swap_dims(1, 2).reshape([b, n, d]))
     }
 }

@@ -6,6 +6,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
+use crate::affine::apply;
 use crate::gelu::gelu;
 
 /// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
@@ -170,12 +171,12 @@ impl ResBlock {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let h = self
             .bn1
-            .forward_instance_normed(self.fc1.forward(x.clone()), 1e-5);
+            .forward_instance_normed(apply(&self.fc1, x.clone()), 1e-5);
         let h = self
             .bn2
-            .forward_instance_normed(self.fc2.forward(relu(h)), 1e-5);
+            .forward_instance_normed(apply(&self.fc2, relu(h)), 1e-5);
         let short = match &self.shortcut {
-            Some(fc) => fc.forward(x),
+            Some(fc) => apply(fc, x),
             None => x,
         };
         relu(h + short)
@@ -204,11 +205,8 @@ impl PointCn {
 
     /// `x: [B, L, C]` with the instance norm over all `L` entries.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self
-            .fc1
-            .forward(gelu(self.bn1.forward_instance_normed(x, 1e-3)));
-        self.fc2
-            .forward(gelu(self.bn2.forward_instance_normed(h, 1e-3)))
+        let h = apply(&self.fc1, gelu(self.bn1.forward_instance_normed(x, 1e-3)));
+        apply(&self.fc2, gelu(self.bn2.forward_instance_normed(h, 1e-3)))
     }
 }
 
@@ -228,7 +226,6 @@ impl PreActLinear {
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.fc
-            .forward(relu(self.bn.forward_instance_normed(x, 1e-3)))
+        apply(&self.fc, relu(self.bn.forward_instance_normed(x, 1e-3)))
     }
 }

@@ -7,6 +7,7 @@
 //! points). The model knows nothing of training schedules, data files or processes: PMix
 //! randomness comes in from outside ([`pmix::PmixNoise`]), so the trainer owns every RNG.
 
+pub mod affine;
 pub mod eight_point;
 pub mod flow_attention;
 pub mod gelu;

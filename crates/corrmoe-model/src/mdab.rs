@@ -6,6 +6,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 
+use crate::affine::{self, apply};
 use crate::gelu::gelu;
 use crate::knn::gather_neighbours;
 use crate::layers::{BatchNorm, PointCn, linear};
@@ -31,8 +32,8 @@ impl GateMlp {
 
     /// The sigmoid gate of a squeezed descriptor (channels last).
     pub fn gate<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let h = gelu(self.bn1.forward(self.fc1.forward(x)));
-        sigmoid(self.bn2.forward(self.fc2.forward(h)))
+        let h = gelu(self.bn1.forward(apply(&self.fc1, x)));
+        sigmoid(self.bn2.forward(apply(&self.fc2, h)))
     }
 }
 
@@ -74,8 +75,8 @@ impl Mdab {
         let w = self.embed.weight.val(); // [2C, C]
         let w2 = w.clone().slice([c..2 * c, 0..c]);
         let w12 = w.slice([0..c, 0..c]) + w2.clone();
-        let centre = x.clone().matmul(w12.unsqueeze()); // [B,N,C]
-        let far = gather_neighbours(x.matmul(w2.unsqueeze()), idx); // [B,N,k,C]
+        let centre = affine::linear(x.clone(), w12, None); // [B,N,C]
+        let far = gather_neighbours(affine::linear(x, w2, None), idx); // [B,N,k,C]
         let g = centre.unsqueeze_dim(2) - far;
         match &self.embed.bias {
             Some(bias) => g + bias.val().reshape([1, 1, 1, c]),
@@ -141,11 +142,11 @@ impl AnnularConv {
         let [b, n, k, c] = x.dims();
         let rings = gelu(
             self.ring_bn
-                .forward(self.ring.forward(x.reshape([b, n, k / 3, 3 * c]))),
+                .forward(apply(&self.ring, x.reshape([b, n, k / 3, 3 * c]))),
         );
         gelu(
             self.merge_bn
-                .forward(self.merge.forward(rings.reshape([b, n, k / 3 * c]))),
+                .forward(apply(&self.merge, rings.reshape([b, n, k / 3 * c]))),
         )
     }
 }

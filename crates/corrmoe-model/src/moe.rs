@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::IndexingUpdateOp;
 use burn::tensor::activation::softmax;
 
+use crate::affine::apply;
 use crate::flow_attention::FlowAttention;
 use crate::gelu::gelu;
 use crate::layers::linear;
@@ -31,7 +32,7 @@ pub struct Expert {
 
 impl Expert {
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.fc2.forward(gelu(self.fc1.forward(x)))
+        apply(&self.fc2, gelu(apply(&self.fc1, x)))
     }
 }
 
@@ -77,7 +78,7 @@ impl Moe {
 
     /// Router logits `[B, N, E]`.
     pub fn logits(&self, x: Tensor<3>) -> Tensor<3> {
-        self.router2.forward(gelu(self.router1.forward(x)))
+        apply(&self.router2, gelu(apply(&self.router1, x)))
     }
 
     /// Per-expert combination weights `[B, N, E]` (zero for unselected experts).

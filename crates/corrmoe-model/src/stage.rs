@@ -6,6 +6,7 @@ use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
+use crate::affine::apply;
 use crate::knn::knn_indices;
 use crate::layers::{BatchNorm, ResBlock, linear};
 use crate::mdab::{AnnularConv, Mdab};
@@ -86,7 +87,7 @@ impl PruningStage {
         assert_eq!(pmix.len(), SITES_PER_STAGE);
         let [b, n, _] = x.dims();
         let eps = self.pmix_eps;
-        let f = relu(self.stem_bn.forward(self.stem.forward(x)));
+        let f = relu(self.stem_bn.forward(apply(&self.stem, x)));
         let f = self.stem_blocks.iter().fold(f, |f, blk| blk.forward(f));
         let fm = mix(f, pmix[0].as_ref(), eps);
         let fi = mix(self.implicit.forward(fm.clone()), pmix[1].as_ref(), eps);
@@ -97,7 +98,7 @@ impl PruningStage {
         if let Some(reduce) = &self.reduce {
             t = reduce.forward(t);
         }
-        let w0 = self.linear0.forward(t.clone()).reshape([b, n]);
+        let w0 = apply(&self.linear0, t.clone()).reshape([b, n]);
         let mut routing = Vec::with_capacity(self.fusion.len());
         for layer in &self.fusion {
             let (next, r) = layer.forward(t);
@@ -105,7 +106,7 @@ impl PruningStage {
             routing.push(r.selected);
         }
         let h = self.pred.forward(t);
-        let w1 = self.linear1.forward(h.clone()).reshape([b, n]);
+        let w1 = apply(&self.linear1, h.clone()).reshape([b, n]);
         StageFeatures { w0, w1, h, routing }
     }
 
@@ -115,6 +116,6 @@ impl PruningStage {
             .head
             .as_ref()
             .expect("only the last stage has a solver head");
-        head.out.forward(head.block.forward(h))
+        apply(&head.out, head.block.forward(h))
     }
 }

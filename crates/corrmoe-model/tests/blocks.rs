@@ -5,6 +5,7 @@ mod common;
 use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
+use corrmoe_model::affine::linear;
 use corrmoe_model::flow_attention::FlowAttention;
 use corrmoe_model::gelu::gelu;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
@@ -556,4 +557,80 @@ fn gelu_is_the_exact_form_with_its_derivative() {
         worst_dx = worst_dx.max(dx_err);
     }
     println!("gelu: worst relative error {worst_y:e}, derivative's absolute error {worst_dx:e}");
+}
+
+#[test]
+fn linear_is_the_product_with_its_gradients() {
+    // against f64 sums, on the CPU kernels: a transposed (strided) input, a weight that is a
+    // slice of a larger matrix, with and without bias; the second shape takes gemm's threads
+    for (b, n, cin, cout) in [(2, 50, 37, 23), (1, 3000, 128, 96)] {
+        let device = Device::flex().autodiff();
+        let xs = random(1, b * cin * n);
+        let ws = random(2, (cin + 5) * cout);
+        let (bs, dy) = (random(3, cout), random(4, b * n * cout));
+        let x = tensor3(&xs, [b, cin, n], &device).require_grad();
+        let w_all = tensor2(&ws, [cin + 5, cout], &device).require_grad();
+        let bias = Tensor::<1>::from_floats(bs.as_slice(), &device).require_grad();
+        let xt = x.clone().swap_dims(1, 2); // [b, n, cin], strided
+        let w = w_all.clone().slice([5..cin + 5, 0..cout]);
+        let y = linear(xt.clone(), w.clone(), Some(bias.clone()));
+        let grads = (y.clone() * tensor3(&dy, [b, n, cout], &device))
+            .sum()
+            .backward();
+        let x_at = |s: usize, i: usize, c: usize| f64::from(xs[(s * cin + c) * n + i]);
+        let w_at = |c: usize, o: usize| f64::from(ws[(c + 5) * cout + o]);
+        let dy_at = |s: usize, i: usize, o: usize| f64::from(dy[(s * n + i) * cout + o]);
+        let (mut y_want, mut dx_want) = (vec![], vec![0f32; b * cin * n]);
+        let (mut dw_want, mut db_sum) = (vec![0f32; (cin + 5) * cout], vec![0f64; cout]);
+        for s in 0..b {
+            for i in 0..n {
+                for o in 0..cout {
+                    let sum: f64 = (0..cin).map(|c| x_at(s, i, c) * w_at(c, o)).sum();
+                    y_want.push((sum + f64::from(bs[o])) as f32);
+                    db_sum[o] += dy_at(s, i, o);
+                }
+                for c in 0..cin {
+                    let sum: f64 = (0..cout).map(|o| dy_at(s, i, o) * w_at(c, o)).sum();
+                    dx_want[(s * cin + c) * n + i] = sum as f32;
+                }
+            }
+        }
+        for c in 0..cin {
+            for o in 0..cout {
+                let sum: f64 = (0..b)
+                    .flat_map(|s| (0..n).map(move |i| (s, i)))
+                    .map(|(s, i)| x_at(s, i, c) * dy_at(s, i, o))
+                    .sum();
+                dw_want[(c + 5) * cout + o] = sum as f32;
+            }
+        }
+        let what = format!("[{b}, {n}, {cin}] -> {cout}");
+        assert_close(&format!("y {what}"), &values(y), &y_want, 1e-5);
+        assert_close(
+            &format!("dx {what}"),
+            &values(x.grad(&grads).unwrap()),
+            &dx_want,
+            1e-5,
+        );
+        // dW sums b n products: f32's error grows with its square root (2e-5 at 3000)
+        let dw = values(w_all.grad(&grads).unwrap());
+        assert_close(&format!("dW {what}"), &dw, &dw_want, 2e-4);
+        let db_want: Vec<f32> = db_sum.iter().map(|&v| v as f32).collect();
+        let db = values(bias.grad(&grads).unwrap());
+        assert_close(&format!("db {what}"), &db, &db_want, 2e-4);
+        // without bias (and without autodiff): the same products
+        let plain = tensor3(&xs, [b, cin, n], &Device::flex()).swap_dims(1, 2);
+        let w_plain = tensor2(&ws, [cin + 5, cout], &Device::flex()).slice([5..cin + 5, 0..cout]);
+        let unbiased: Vec<f32> = y_want
+            .iter()
+            .enumerate()
+            .map(|(j, v)| v - bs[j % cout])
+            .collect();
+        assert_close(
+            &format!("no bias {what}"),
+            &values(linear(plain, w_plain, None)),
+            &unbiased,
+            1e-5,
+        );
+    }
 }
