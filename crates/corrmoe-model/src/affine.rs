@@ -170,9 +170,9 @@ impl<B: Backend + AffineOps, C: CheckpointStrategy> AffineOps for Autodiff<B, C>
     }
 }
 
-/// A strided f32 matrix within a flex tensor's storage.
+/// A strided f32 matrix within a slice (a flex tensor's storage, or a kernel's own rows).
 #[derive(Clone, Copy)]
-struct View<'a> {
+pub(crate) struct View<'a> {
     data: &'a [f32],
     offset: usize,
     rows: usize,
@@ -187,7 +187,26 @@ impl<'a> View<'a> {
         let layout = t.layout();
         let (rows, cols, row_stride, col_stride) =
             layout.as_2d_strides().expect("linear: a 2-D weight");
-        Self::checked(t, layout.start_offset(), rows, cols, row_stride, col_stride)
+        let data = t.storage::<f32>();
+        Self::checked(
+            data,
+            layout.start_offset(),
+            rows,
+            cols,
+            row_stride,
+            col_stride,
+        )
+    }
+
+    /// `rows × cols` values, row after row.
+    pub(crate) fn dense(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        assert_eq!(
+            data.len(),
+            rows * cols,
+            "a {rows} × {cols} matrix of {}",
+            data.len()
+        );
+        Self::checked(data, 0, rows, cols, cols as isize, 1)
     }
 
     /// A contiguous tensor `[.., C]` as the matrix of its rows.
@@ -197,28 +216,34 @@ impl<'a> View<'a> {
         let dims = layout.shape();
         let cols = dims[dims.num_dims() - 1];
         let rows = layout.num_elements() / cols.max(1);
-        Self::checked(t, layout.start_offset(), rows, cols, cols as isize, 1)
+        Self::checked(
+            t.storage(),
+            layout.start_offset(),
+            rows,
+            cols,
+            cols as isize,
+            1,
+        )
     }
 
     /// Within bounds by construction: `gemm` reads through raw pointers.
     fn checked(
-        t: &'a FlexTensor,
+        data: &'a [f32],
         offset: usize,
         rows: usize,
         cols: usize,
         row_stride: isize,
         col_stride: isize,
     ) -> Self {
-        let data = t.storage::<f32>();
         assert!(
             row_stride >= 0 && col_stride >= 0,
-            "linear: negative strides"
+            "a view with negative strides"
         );
         let last = (rows.saturating_sub(1)) * row_stride as usize
             + (cols.saturating_sub(1)) * col_stride as usize;
         assert!(
             rows * cols == 0 || offset + last < data.len(),
-            "linear: a view beyond its storage"
+            "a view beyond its storage"
         );
         Self {
             data,
@@ -230,7 +255,7 @@ impl<'a> View<'a> {
         }
     }
 
-    fn transposed(self) -> Self {
+    pub(crate) fn transposed(self) -> Self {
         Self {
             rows: self.cols,
             cols: self.rows,
@@ -243,14 +268,14 @@ impl<'a> View<'a> {
 
 /// `out = a b`, or `out += a b` with `accumulate`; `out` is row-major `[a.rows, b.cols]`. Large
 /// products run on rayon's threads (each output element by one thread: deterministic).
-fn product(a: View, b: View, out: &mut [f32], accumulate: bool) {
+pub(crate) fn product(a: View, b: View, out: &mut [f32], accumulate: bool) {
     const PARALLEL_FROM: usize = 192 * 192 * 192; // burn-flex's threshold
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    assert_eq!(k, b.rows, "linear: [{m}, {k}] times [{}, {n}]", b.rows);
+    assert_eq!(k, b.rows, "a product of [{m}, {k}] and [{}, {n}]", b.rows);
     assert_eq!(
         out.len(),
         m * n,
-        "linear: output of {} for [{m}, {n}]",
+        "an output of {} for [{m}, {n}]",
         out.len()
     );
     if m * n * k == 0 {

@@ -10,6 +10,7 @@
 pub mod affine;
 pub mod eight_point;
 pub mod flow_attention;
+pub mod flow_cpu;
 pub mod gelu;
 pub mod knn;
 pub mod layers;

@@ -6,7 +6,7 @@ use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
 use corrmoe_model::affine::linear;
-use corrmoe_model::flow_attention::FlowAttention;
+use corrmoe_model::flow_attention::{FlowAttention, attend, attend_in_ops};
 use corrmoe_model::gelu::gelu;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
 use corrmoe_model::mdab::Mdab;
@@ -632,5 +632,38 @@ fn linear_is_the_product_with_its_gradients() {
             &unbiased,
             1e-5,
         );
+    }
+}
+
+#[test]
+fn flow_attention_kernel_matches_its_operations() {
+    // the CPU kernel against the same formulas in burn's operations, values and the gradients
+    // of q, k and v; scales 1 and 3 put cons_src on both sides of the clamp at ±1
+    for (b, n, d, heads, scale) in [(2, 37, 12, 3, 1.0), (1, 300, 64, 4, 3.0)] {
+        let device = Device::flex().autodiff();
+        let input = |seed| {
+            let v: Vec<f32> = random(seed, b * n * d).iter().map(|x| x * scale).collect();
+            tensor3(&v, [b, n, d], &device).require_grad()
+        };
+        let (q, k, v) = (input(11), input(12), input(13));
+        let dy = tensor3(&random(14, b * n * d), [b, n, d], &device);
+        let run = |core: fn(Tensor<3>, Tensor<3>, Tensor<3>, usize, f64) -> Tensor<3>| {
+            let y = core(q.clone(), k.clone(), v.clone(), heads, 1e-6);
+            let grads = (y.clone() * dy.clone()).sum().backward();
+            let grad = |t: &Tensor<3>| values(t.grad(&grads).unwrap());
+            [values(y), grad(&q), grad(&k), grad(&v)]
+        };
+        let kernel = run(attend);
+        let ops = run(attend_in_ops);
+        for (what, (got, want)) in ["y", "dq", "dk", "dv"].iter().zip(kernel.iter().zip(&ops)) {
+            let peak = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let tol = 2e-5 * peak.max(1e-6);
+            for (g, w) in got.iter().zip(want) {
+                assert!(
+                    (g - w).abs() <= tol,
+                    "{what} [{b}, {n}, {d}] x{scale}: {g} vs {w}"
+                );
+            }
+        }
     }
 }

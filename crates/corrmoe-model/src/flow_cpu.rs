@@ -1,0 +1,516 @@
+//! Flow attention's core (spec 2.7) as one CPU kernel, forward and backward.
+//!
+//! In burn's operations the core is some thirty passes over `[B, H, N, dh]`, single-threaded on
+//! burn-flex, with broadcasts, reductions over the token axis of strided views and a sigmoid
+//! of three transcendental passes (`exp(-log(1 + exp(-x)))`): 24 ms per layer at B = 2,
+//! N = 1000, D = 256 where the arithmetic is a few million operations. Here each (sample, head)
+//! is one job on rayon's threads over the head's columns gathered into contiguous rows; the
+//! backward recomputes the forward's per-token quantities rather than keeping them.
+//! [`crate::flow_attention::attend`] holds the same formulas in burn's operations (the cubecl
+//! path), and the tests compare the two.
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::{Autodiff, Backend, Flex, backend_extension, tensor::FloatTensor};
+use burn::tensor::{Shape, TensorData};
+use rayon::prelude::*;
+
+use crate::affine::{View, product};
+
+/// The core of flow attention on `q, k, v: [B, N, D]` (the projections, before the sigmoid
+/// kernels) with `heads` heads: `[B, N, D]`, before the output projection.
+#[backend_extension(Flex, Autodiff)]
+pub trait FlowOps: Backend {
+    fn flow_attend(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> FloatTensor<Self>;
+}
+
+/// The backward, on the backends under autodiff that have the kernel.
+pub trait FlowBackward: Backend {
+    /// The gradients of `q`, `k` and `v` for the output gradient `grad`.
+    fn flow_attend_backward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+impl FlowOps for Flex {
+    fn flow_attend(
+        q: FlexTensor,
+        k: FlexTensor,
+        v: FlexTensor,
+        heads: usize,
+        eps: f32,
+    ) -> FlexTensor {
+        let layout = Layout::of(&q, heads);
+        let inputs = [q, k, v].map(|t| t.to_contiguous());
+        let [q, k, v] = inputs.each_ref().map(|t| slice(t, &layout));
+        let ys = layout.per_head(|s, h| {
+            let [q, k, v] = [q, k, v].map(|t| layout.gather(t, s, h));
+            Flow::new(&q, &k, &v, layout.n, layout.dh, eps).output()
+        });
+        layout.scatter(vec![ys]).pop().expect("one output")
+    }
+}
+
+impl FlowBackward for Flex {
+    fn flow_attend_backward(
+        q: FlexTensor,
+        k: FlexTensor,
+        v: FlexTensor,
+        grad: FlexTensor,
+        heads: usize,
+        eps: f32,
+    ) -> (FlexTensor, FlexTensor, FlexTensor) {
+        let layout = Layout::of(&q, heads);
+        let inputs = [q, k, v, grad].map(|t| t.to_contiguous());
+        let [q, k, v, g] = inputs.each_ref().map(|t| slice(t, &layout));
+        let per_head = layout.per_head(|s, h| {
+            let [q, k, v, g] = [q, k, v, g].map(|t| layout.gather(t, s, h));
+            Flow::new(&q, &k, &v, layout.n, layout.dh, eps).backward(&v, &g)
+        });
+        let (mut dq, mut dk, mut dv) = (vec![], vec![], vec![]);
+        for [a, b, c] in per_head {
+            dq.push(a);
+            dk.push(b);
+            dv.push(c);
+        }
+        let [dq, dk, dv] = layout
+            .scatter(vec![dq, dk, dv])
+            .try_into()
+            .expect("three gradients");
+        (dq, dk, dv)
+    }
+}
+
+impl<B: Backend + FlowOps + FlowBackward, C: CheckpointStrategy> FlowOps for Autodiff<B, C> {
+    fn flow_attend(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct Attend;
+
+        impl<B: Backend + FlowBackward> Backward<B, 3> for Attend {
+            type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, usize, f32);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 3>,
+                grads: &mut Gradients,
+                _: &mut Checkpointer,
+            ) {
+                let grad = grads.consume::<B>(&ops.node);
+                let (q, k, v, heads, eps) = ops.state;
+                let (dq, dk, dv) = B::flow_attend_backward(q, k, v, grad, heads, eps);
+                for (node, d) in ops.parents.into_iter().zip([dq, dk, dv]) {
+                    if let Some(node) = node {
+                        grads.register::<B>(node.id, d);
+                    }
+                }
+            }
+        }
+
+        let prep = Attend.prepare::<C>([q.node(), k.node(), v.node()]);
+        let (q, k, v) = (q.into_primitive(), k.into_primitive(), v.into_primitive());
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(
+                (q.clone(), k.clone(), v.clone(), heads, eps),
+                B::flow_attend(q, k, v, heads, eps),
+            ),
+            OpsKind::UnTracked(prep) => prep.finish(B::flow_attend(q, k, v, heads, eps)),
+        }
+    }
+}
+
+/// `[B, N, D]` tensors split into `H` heads of `dh` columns.
+struct Layout {
+    shape: Shape,
+    b: usize,
+    n: usize,
+    d: usize,
+    heads: usize,
+    dh: usize,
+}
+
+impl Layout {
+    fn of(t: &FlexTensor, heads: usize) -> Self {
+        let shape = t.layout().shape().clone();
+        let [b, n, d] = shape[..] else {
+            panic!("flow attention: [B, N, D] inputs, not {shape:?}");
+        };
+        assert!(
+            heads > 0 && d % heads == 0,
+            "flow attention: {d} columns in {heads} heads"
+        );
+        Self {
+            b,
+            n,
+            d,
+            heads,
+            dh: d / heads,
+            shape,
+        }
+    }
+
+    /// `f(sample, head)` for every head of every sample, on rayon's threads, in order.
+    fn per_head<T: Send>(&self, f: impl Fn(usize, usize) -> T + Sync) -> Vec<T> {
+        (0..self.b * self.heads)
+            .into_par_iter()
+            .map(|j| f(j / self.heads, j % self.heads))
+            .collect()
+    }
+
+    /// Head `h` of sample `s` as `n` contiguous rows of `dh`.
+    fn gather(&self, t: &[f32], s: usize, h: usize) -> Vec<f32> {
+        let sample = &t[s * self.n * self.d..(s + 1) * self.n * self.d];
+        sample
+            .chunks_exact(self.d)
+            .flat_map(|row| &row[h * self.dh..(h + 1) * self.dh])
+            .copied()
+            .collect()
+    }
+
+    /// Tensors `[B, N, D]` from per-head rows (in `per_head`'s order), one for each list.
+    fn scatter(&self, lists: Vec<Vec<Vec<f32>>>) -> Vec<FlexTensor> {
+        lists
+            .into_iter()
+            .map(|per_head| {
+                let mut out = vec![0f32; self.b * self.n * self.d];
+                for (j, rows) in per_head.iter().enumerate() {
+                    let (s, h) = (j / self.heads, j % self.heads);
+                    let sample = &mut out[s * self.n * self.d..(s + 1) * self.n * self.d];
+                    for (row, head_row) in sample
+                        .chunks_exact_mut(self.d)
+                        .zip(rows.chunks_exact(self.dh))
+                    {
+                        row[h * self.dh..(h + 1) * self.dh].copy_from_slice(head_row);
+                    }
+                }
+                FlexTensor::from_data(TensorData::new(out, self.shape.clone()))
+            })
+            .collect()
+    }
+}
+
+fn slice<'a>(t: &'a FlexTensor, layout: &Layout) -> &'a [f32] {
+    let s = t
+        .as_slice::<f32>()
+        .expect("flow attention: contiguous f32 tensors");
+    assert_eq!(
+        t.layout().shape(),
+        &layout.shape,
+        "flow attention: q, k, v of one shape"
+    );
+    s
+}
+
+/// One head's forward quantities, in the spec's names: `q, k` the sigmoid kernels (`n` rows of
+/// `dh`), `sink_in`, `src_out`, the conserved flows, `alloc`, `comp` and `kv`.
+struct Flow {
+    n: usize,
+    dh: usize,
+    eps: f32,
+    q: Vec<f32>,
+    k: Vec<f32>,
+    q_sum: Vec<f32>,
+    k_sum: Vec<f32>,
+    sink_in: Vec<f32>,
+    src_out: Vec<f32>,
+    /// `Σ_j k_j src_out_j` and `Σ_i q_i sink_in_i`.
+    k_flow: Vec<f32>,
+    q_flow: Vec<f32>,
+    /// `cons_src` before the clamp.
+    cons_src: Vec<f32>,
+    alloc: Vec<f32>,
+    comp: Vec<f32>,
+    kv: Vec<f32>,
+}
+
+impl Flow {
+    fn new(q_in: &[f32], k_in: &[f32], v: &[f32], n: usize, dh: usize, eps: f32) -> Self {
+        let q: Vec<f32> = q_in.iter().map(|&x| sigmoid(x)).collect();
+        let k: Vec<f32> = k_in.iter().map(|&x| sigmoid(x)).collect();
+        let (q_sum, k_sum) = (column_sums(&q, dh), column_sums(&k, dh));
+        let sink_in: Vec<f32> = q
+            .chunks_exact(dh)
+            .map(|a| 1.0 / dot(a, &k_sum, eps))
+            .collect();
+        let src_out: Vec<f32> = k
+            .chunks_exact(dh)
+            .map(|a| 1.0 / dot(a, &q_sum, eps))
+            .collect();
+        let k_flow = weighted_sums(&k, &src_out, dh);
+        let q_flow = weighted_sums(&q, &sink_in, dh);
+        let alloc = q
+            .chunks_exact(dh)
+            .map(|a| sigmoid(dot(a, &k_flow, eps)))
+            .collect();
+        let cons_src: Vec<f32> = k.chunks_exact(dh).map(|a| dot(a, &q_flow, eps)).collect();
+        let clamped = cons_src.iter().map(|r| r.clamp(-1.0, 1.0));
+        let max = clamped.clone().fold(f32::NEG_INFINITY, f32::max);
+        let exps: Vec<f32> = clamped.map(|r| (r - max).exp()).collect();
+        let total: f32 = exps.iter().sum();
+        let comp: Vec<f32> = exps.iter().map(|e| e / total * n as f32).collect();
+        // kv = kᵀ diag(comp) v
+        let mut kv = vec![0f32; dh * dh];
+        let cv = scaled_rows(v, &comp, dh);
+        product(
+            View::dense(&k, n, dh).transposed(),
+            View::dense(&cv, n, dh),
+            &mut kv,
+            false,
+        );
+        Self {
+            n,
+            dh,
+            eps,
+            q,
+            k,
+            q_sum,
+            k_sum,
+            sink_in,
+            src_out,
+            k_flow,
+            q_flow,
+            cons_src,
+            alloc,
+            comp,
+            kv,
+        }
+    }
+
+    /// `y_i = sink_in_i alloc_i (q_i kv)`.
+    fn output(&self) -> Vec<f32> {
+        let mut y = self.q_kv();
+        let w: Vec<f32> = self
+            .sink_in
+            .iter()
+            .zip(&self.alloc)
+            .map(|(s, a)| s * a)
+            .collect();
+        scale_rows(&mut y, &w, self.dh);
+        y
+    }
+
+    /// `q kv`: `n` rows of `dh`.
+    fn q_kv(&self) -> Vec<f32> {
+        let (n, dh) = (self.n, self.dh);
+        let mut u = vec![0f32; n * dh];
+        product(
+            View::dense(&self.q, n, dh),
+            View::dense(&self.kv, dh, dh),
+            &mut u,
+            false,
+        );
+        u
+    }
+
+    /// The gradients of the inputs (before the sigmoids) for the output's gradient `g`, by the
+    /// chain rule through [`Flow::new`] and [`Flow::output`] in reverse.
+    fn backward(&self, v: &[f32], g: &[f32]) -> [Vec<f32>; 3] {
+        let (n, dh, eps) = (self.n, self.dh, self.eps);
+        let (mut dq, mut dk, mut dv) = (vec![0f32; n * dh], vec![0f32; n * dh], vec![0f32; n * dh]);
+        // y_i = w_i u_i, u_i = q_i kv, w_i = sink_in_i alloc_i
+        let u = self.q_kv();
+        let w: Vec<f32> = self
+            .sink_in
+            .iter()
+            .zip(&self.alloc)
+            .map(|(s, a)| s * a)
+            .collect();
+        let wg = scaled_rows(g, &w, dh);
+        let mut d_sink_in = vec![0f32; n];
+        let mut d_cons_sink = vec![0f32; n];
+        for i in 0..n {
+            let d_w: f32 = row(g, i, dh)
+                .iter()
+                .zip(row(&u, i, dh))
+                .map(|(a, b)| a * b)
+                .sum();
+            d_sink_in[i] = d_w * self.alloc[i];
+            let d_alloc = d_w * self.sink_in[i];
+            d_cons_sink[i] = d_alloc * self.alloc[i] * (1.0 - self.alloc[i]);
+        }
+        // d q = (w g) kvᵀ, d kv = qᵀ (w g)
+        let (q, kv, wg_m) = (
+            View::dense(&self.q, n, dh),
+            View::dense(&self.kv, dh, dh),
+            View::dense(&wg, n, dh),
+        );
+        product(wg_m, kv.transposed(), &mut dq, true);
+        let mut d_kv = vec![0f32; dh * dh];
+        product(q.transposed(), wg_m, &mut d_kv, false);
+        // kv = kᵀ diag(comp) v: with t = v d_kvᵀ, d k = diag(comp) t, d comp_j = k_j·t_j,
+        // d v = diag(comp) k d_kv
+        let d_kv_m = View::dense(&d_kv, dh, dh);
+        let mut t = vec![0f32; n * dh];
+        product(View::dense(v, n, dh), d_kv_m.transposed(), &mut t, false);
+        let d_comp: Vec<f32> = (0..n)
+            .map(|j| {
+                row(&self.k, j, dh)
+                    .iter()
+                    .zip(row(&t, j, dh))
+                    .map(|(a, b)| a * b)
+                    .sum()
+            })
+            .collect();
+        scale_rows(&mut t, &self.comp, dh);
+        axpy(&mut dk, 1.0, &t);
+        let ck = scaled_rows(&self.k, &self.comp, dh);
+        product(View::dense(&ck, n, dh), d_kv_m, &mut dv, true);
+        // comp = n softmax(clamp(cons_src)): d cons_src_j = comp_j (d comp_j - Σ_l comp_l d comp_l / n),
+        // passed where the clamp is inactive (burn's masks: at ±1 included)
+        let mean: f32 = self
+            .comp
+            .iter()
+            .zip(&d_comp)
+            .map(|(c, d)| c * d)
+            .sum::<f32>()
+            / n as f32;
+        let d_cons_src: Vec<f32> = (0..n)
+            .map(|j| {
+                let r = self.cons_src[j];
+                let pass = (-1.0..=1.0).contains(&r);
+                if pass {
+                    self.comp[j] * (d_comp[j] - mean)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        // cons_src_j = (k_j + eps)·(q_flow + eps): into k_j and q_flow
+        let mut d_q_flow = vec![0f32; dh];
+        for j in 0..n {
+            let kj = row(&self.k, j, dh);
+            let d = d_cons_src[j];
+            let dkj = &mut dk[j * dh..(j + 1) * dh];
+            for (dkd, &qf) in dkj.iter_mut().zip(&self.q_flow) {
+                *dkd += d * (qf + eps);
+            }
+            for (dq, &kd) in d_q_flow.iter_mut().zip(kj) {
+                *dq += d * (kd + eps);
+            }
+        }
+        // cons_sink_i = (q_i + eps)·(k_flow + eps): into q_i and k_flow
+        let mut d_k_flow = vec![0f32; dh];
+        for i in 0..n {
+            let qi = row(&self.q, i, dh);
+            let d = d_cons_sink[i];
+            let dqi = &mut dq[i * dh..(i + 1) * dh];
+            for (dqd, &kf) in dqi.iter_mut().zip(&self.k_flow) {
+                *dqd += d * (kf + eps);
+            }
+            for (dkf, &qd) in d_k_flow.iter_mut().zip(qi) {
+                *dkf += d * (qd + eps);
+            }
+        }
+        // q_flow = Σ_i q_i sink_in_i, then sink_in_i = 1 / ((q_i + eps)·(k_sum + eps))
+        let mut d_k_sum = vec![0f32; dh];
+        for i in 0..n {
+            let qi = row(&self.q, i, dh);
+            let s = self.sink_in[i];
+            let dqi = &mut dq[i * dh..(i + 1) * dh];
+            axpy(dqi, s, &d_q_flow);
+            let d_s = d_sink_in[i] + qi.iter().zip(&d_q_flow).map(|(a, b)| a * b).sum::<f32>();
+            let d_den = -d_s * s * s;
+            for (dqd, &ks) in dqi.iter_mut().zip(&self.k_sum) {
+                *dqd += d_den * (ks + eps);
+            }
+            for (dks, &qd) in d_k_sum.iter_mut().zip(qi) {
+                *dks += d_den * (qd + eps);
+            }
+        }
+        // k_flow = Σ_j k_j src_out_j, then src_out_j = 1 / ((k_j + eps)·(q_sum + eps))
+        let mut d_q_sum = vec![0f32; dh];
+        for j in 0..n {
+            let kj = row(&self.k, j, dh);
+            let s = self.src_out[j];
+            let dkj = &mut dk[j * dh..(j + 1) * dh];
+            axpy(dkj, s, &d_k_flow);
+            let d_s: f32 = kj.iter().zip(&d_k_flow).map(|(a, b)| a * b).sum();
+            let d_den = -d_s * s * s;
+            for (dkd, &qs) in dkj.iter_mut().zip(&self.q_sum) {
+                *dkd += d_den * (qs + eps);
+            }
+            for (dqs, &kd) in d_q_sum.iter_mut().zip(kj) {
+                *dqs += d_den * (kd + eps);
+            }
+        }
+        // the sums over tokens, then the sigmoids
+        for (dqi, qi) in dq.chunks_exact_mut(dh).zip(self.q.chunks_exact(dh)) {
+            for ((d, &qs), &y) in dqi.iter_mut().zip(&d_q_sum).zip(qi) {
+                *d = (*d + qs) * y * (1.0 - y);
+            }
+        }
+        for (dkj, kj) in dk.chunks_exact_mut(dh).zip(self.k.chunks_exact(dh)) {
+            for ((d, &ks), &y) in dkj.iter_mut().zip(&d_k_sum).zip(kj) {
+                *d = (*d + ks) * y * (1.0 - y);
+            }
+        }
+        [dq, dk, dv]
+    }
+}
+
+/// Row `i` of rows of `width`.
+fn row(t: &[f32], i: usize, width: usize) -> &[f32] {
+    &t[i * width..(i + 1) * width]
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// `(a + eps)·(b + eps)`.
+fn dot(a: &[f32], b: &[f32], eps: f32) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x + eps) * (y + eps)).sum()
+}
+
+fn column_sums(rows: &[f32], width: usize) -> Vec<f32> {
+    let mut sum = vec![0f32; width];
+    for row in rows.chunks_exact(width) {
+        axpy(&mut sum, 1.0, row);
+    }
+    sum
+}
+
+/// `Σ_i w_i row_i`.
+fn weighted_sums(rows: &[f32], weights: &[f32], width: usize) -> Vec<f32> {
+    let mut sum = vec![0f32; width];
+    for (row, &w) in rows.chunks_exact(width).zip(weights) {
+        axpy(&mut sum, w, row);
+    }
+    sum
+}
+
+/// Row `i` of `rows` times `weights[i]`.
+fn scaled_rows(rows: &[f32], weights: &[f32], width: usize) -> Vec<f32> {
+    let mut out = rows.to_vec();
+    scale_rows(&mut out, weights, width);
+    out
+}
+
+fn scale_rows(rows: &mut [f32], weights: &[f32], width: usize) {
+    for (row, &w) in rows.chunks_exact_mut(width).zip(weights) {
+        row.iter_mut().for_each(|x| *x *= w);
+    }
+}
+
+/// `y += a x`.
+fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
+    y.iter_mut().zip(x).for_each(|(y, &x)| *y += a * x);
+}
