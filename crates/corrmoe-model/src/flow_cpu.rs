@@ -320,6 +320,30 @@ impl Flow {
         u
     }
 
+    /// The backward of `flow = Σ_i a_i w_i` with `w_i = 1 / ((a_i + eps)·(sum + eps))`, for
+    /// the gradient `d_flow` and a gradient `d_w` that `w` has already: adds to `da` and returns
+    /// the gradient of `sum`.
+    fn flow_backward(
+        &self,
+        a: &[f32],
+        w: &[f32],
+        d_w: &[f32],
+        d_flow: &[f32],
+        sum: &[f32],
+        da: &mut [f32],
+    ) -> Vec<f32> {
+        let dh = self.dh;
+        let d_den: Vec<f32> = (0..self.n)
+            .map(|i| {
+                let ai = row(a, i, dh);
+                axpy(&mut da[i * dh..(i + 1) * dh], w[i], d_flow);
+                let d_wi = d_w[i] + ai.iter().zip(d_flow).map(|(x, y)| x * y).sum::<f32>();
+                -d_wi * w[i] * w[i]
+            })
+            .collect();
+        dot_backward(a, sum, &d_den, self.eps, da)
+    }
+
     /// The gradients of the inputs (before the sigmoids) for the output's gradient `g`, by the
     /// chain rule through [`Flow::new`] and [`Flow::output`] in reverse.
     fn backward(&self, v: &[f32], g: &[f32]) -> [Vec<f32>; 3] {
@@ -393,64 +417,28 @@ impl Flow {
                 }
             })
             .collect();
-        // cons_src_j = (k_j + eps)·(q_flow + eps): into k_j and q_flow
-        let mut d_q_flow = vec![0f32; dh];
-        for j in 0..n {
-            let kj = row(&self.k, j, dh);
-            let d = d_cons_src[j];
-            let dkj = &mut dk[j * dh..(j + 1) * dh];
-            for (dkd, &qf) in dkj.iter_mut().zip(&self.q_flow) {
-                *dkd += d * (qf + eps);
-            }
-            for (dq, &kd) in d_q_flow.iter_mut().zip(kj) {
-                *dq += d * (kd + eps);
-            }
-        }
-        // cons_sink_i = (q_i + eps)·(k_flow + eps): into q_i and k_flow
-        let mut d_k_flow = vec![0f32; dh];
-        for i in 0..n {
-            let qi = row(&self.q, i, dh);
-            let d = d_cons_sink[i];
-            let dqi = &mut dq[i * dh..(i + 1) * dh];
-            for (dqd, &kf) in dqi.iter_mut().zip(&self.k_flow) {
-                *dqd += d * (kf + eps);
-            }
-            for (dkf, &qd) in d_k_flow.iter_mut().zip(qi) {
-                *dkf += d * (qd + eps);
-            }
-        }
-        // q_flow = Σ_i q_i sink_in_i, then sink_in_i = 1 / ((q_i + eps)·(k_sum + eps))
-        let mut d_k_sum = vec![0f32; dh];
-        for i in 0..n {
-            let qi = row(&self.q, i, dh);
-            let s = self.sink_in[i];
-            let dqi = &mut dq[i * dh..(i + 1) * dh];
-            axpy(dqi, s, &d_q_flow);
-            let d_s = d_sink_in[i] + qi.iter().zip(&d_q_flow).map(|(a, b)| a * b).sum::<f32>();
-            let d_den = -d_s * s * s;
-            for (dqd, &ks) in dqi.iter_mut().zip(&self.k_sum) {
-                *dqd += d_den * (ks + eps);
-            }
-            for (dks, &qd) in d_k_sum.iter_mut().zip(qi) {
-                *dks += d_den * (qd + eps);
-            }
-        }
-        // k_flow = Σ_j k_j src_out_j, then src_out_j = 1 / ((k_j + eps)·(q_sum + eps))
-        let mut d_q_sum = vec![0f32; dh];
-        for j in 0..n {
-            let kj = row(&self.k, j, dh);
-            let s = self.src_out[j];
-            let dkj = &mut dk[j * dh..(j + 1) * dh];
-            axpy(dkj, s, &d_k_flow);
-            let d_s: f32 = kj.iter().zip(&d_k_flow).map(|(a, b)| a * b).sum();
-            let d_den = -d_s * s * s;
-            for (dkd, &qs) in dkj.iter_mut().zip(&self.q_sum) {
-                *dkd += d_den * (qs + eps);
-            }
-            for (dqs, &kd) in d_q_sum.iter_mut().zip(kj) {
-                *dqs += d_den * (kd + eps);
-            }
-        }
+        // cons_src_j = (k_j + eps)·(q_flow + eps), cons_sink_i = (q_i + eps)·(k_flow + eps)
+        let d_q_flow = dot_backward(&self.k, &self.q_flow, &d_cons_src, eps, &mut dk);
+        let d_k_flow = dot_backward(&self.q, &self.k_flow, &d_cons_sink, eps, &mut dq);
+        // q_flow = Σ_i q_i sink_in_i, sink_in_i = 1 / ((q_i + eps)·(k_sum + eps)); likewise
+        // k_flow = Σ_j k_j src_out_j, src_out_j = 1 / ((k_j + eps)·(q_sum + eps))
+        let d_k_sum = self.flow_backward(
+            &self.q,
+            &self.sink_in,
+            &d_sink_in,
+            &d_q_flow,
+            &self.k_sum,
+            &mut dq,
+        );
+        let zero = vec![0f32; n];
+        let d_q_sum = self.flow_backward(
+            &self.k,
+            &self.src_out,
+            &zero,
+            &d_k_flow,
+            &self.q_sum,
+            &mut dk,
+        );
         // the sums over tokens, then the sigmoids
         for (dqi, qi) in dq.chunks_exact_mut(dh).zip(self.q.chunks_exact(dh)) {
             for ((d, &qs), &y) in dqi.iter_mut().zip(&d_q_sum).zip(qi) {
@@ -473,6 +461,22 @@ fn row(t: &[f32], i: usize, width: usize) -> &[f32] {
 
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
+}
+
+/// The backward of `r_i = (a_i + eps)·(s + eps)` over the rows `a_i` for the gradients `d_r`:
+/// adds `d_r_i (s + eps)` to row `i` of `da` and returns the gradient of `s`.
+fn dot_backward(a: &[f32], s: &[f32], d_r: &[f32], eps: f32, da: &mut [f32]) -> Vec<f32> {
+    let width = s.len();
+    let mut d_s = vec![0f32; width];
+    for (i, &d) in d_r.iter().enumerate() {
+        for (x, &sv) in da[i * width..(i + 1) * width].iter_mut().zip(s) {
+            *x += d * (sv + eps);
+        }
+        for (y, &av) in d_s.iter_mut().zip(row(a, i, width)) {
+            *y += d * (av + eps);
+        }
+    }
+    d_s
 }
 
 /// `(a + eps)·(b + eps)`.
