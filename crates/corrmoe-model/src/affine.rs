@@ -41,8 +41,7 @@ pub fn linear<const D: usize>(
     ))
 }
 
-/// The map and its gradients, for the backends that have kernels of their own; the gradients'
-/// default bodies are burn's.
+/// The map, for the backends that have a kernel of their own.
 #[backend_extension(Flex, Autodiff)]
 pub trait AffineOps: Backend {
     fn affine(
@@ -50,21 +49,18 @@ pub trait AffineOps: Backend {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
+}
 
+/// Its gradients, on the backends under autodiff that have the kernel.
+pub trait AffineBackward: Backend {
     /// `grad Wᵀ`, the gradient of `x`.
-    fn affine_backward_x(weight: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::linear_x_backward(weight, grad)
-    }
+    fn affine_backward_x(weight: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// `xᵀ grad` over all rows, the gradient of `W`.
-    fn affine_backward_weight(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::linear_weight_backward(x, grad)
-    }
+    fn affine_backward_weight(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// The sum of `grad`'s rows, the gradient of `b`.
-    fn affine_backward_bias(grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::linear_bias_backward(grad)
-    }
+    fn affine_backward_bias(grad: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
 impl AffineOps for Flex {
@@ -83,7 +79,9 @@ impl AffineOps for Flex {
         product(a, w, &mut out, true);
         tensor(out, with_last(x.layout().shape(), w.cols))
     }
+}
 
+impl AffineBackward for Flex {
     fn affine_backward_x(weight: FlexTensor, grad: FlexTensor) -> FlexTensor {
         let grad = grad.to_contiguous();
         let (g, w) = (View::rows(&grad), View::of(&weight));
@@ -122,7 +120,7 @@ impl AffineOps for Flex {
     }
 }
 
-impl<B: Backend + AffineOps, C: CheckpointStrategy> AffineOps for Autodiff<B, C> {
+impl<B: Backend + AffineOps + AffineBackward, C: CheckpointStrategy> AffineOps for Autodiff<B, C> {
     fn affine(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -131,7 +129,7 @@ impl<B: Backend + AffineOps, C: CheckpointStrategy> AffineOps for Autodiff<B, C>
         #[derive(Debug)]
         struct Affine;
 
-        impl<B: Backend + AffineOps> Backward<B, 3> for Affine {
+        impl<B: Backend + AffineBackward> Backward<B, 3> for Affine {
             type State = (FloatTensor<B>, FloatTensor<B>);
 
             fn backward(
