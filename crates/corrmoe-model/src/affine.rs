@@ -104,14 +104,10 @@ impl AffineBackward for Flex {
         let cols = View::rows(&grad).cols;
         let g = grad.as_slice::<f32>().expect("linear: an f32 gradient");
         // Partial sums over fixed chunks, added in order: the same result on any thread count.
-        let column_sums = |rows: &[f32]| {
-            let mut acc = vec![0.0f32; cols];
-            for row in rows.chunks_exact(cols) {
-                acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v);
-            }
-            acc
-        };
-        let partials: Vec<Vec<f32>> = g.par_chunks(cols * ROWS).map(column_sums).collect();
+        let partials: Vec<Vec<f32>> = g
+            .par_chunks(cols * ROWS)
+            .map(|rows| column_sums(rows, cols))
+            .collect();
         let mut sum = vec![0.0f32; cols];
         for p in &partials {
             sum.iter_mut().zip(p).for_each(|(s, &v)| *s += v);
@@ -308,6 +304,15 @@ pub(crate) fn product(a: View, b: View, out: &mut [f32], accumulate: bool) {
             parallelism,
         );
     }
+}
+
+/// The sums of the columns of rows of `width`.
+pub(crate) fn column_sums(rows: &[f32], width: usize) -> Vec<f32> {
+    let mut sum = vec![0f32; width];
+    for row in rows.chunks_exact(width) {
+        sum.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+    }
+    sum
 }
 
 fn with_last(shape: &Shape, last: usize) -> Shape {

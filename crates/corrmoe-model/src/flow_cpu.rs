@@ -17,7 +17,7 @@ use burn::backend::{Autodiff, Backend, Flex, backend_extension, tensor::FloatTen
 use burn::tensor::{Shape, TensorData};
 use rayon::prelude::*;
 
-use crate::affine::{View, product};
+use crate::affine::{View, column_sums, product};
 
 /// The core of flow attention on `q, k, v: [B, N, D]` (the projections, before the sigmoid
 /// kernels) with `heads` heads: `[B, N, D]`, before the output projection.
@@ -60,7 +60,7 @@ impl FlowOps for Flex {
             let [q, k, v] = [q, k, v].map(|t| layout.gather(t, s, h));
             Flow::new(&q, &k, &v, layout.n, layout.dh, eps).output()
         });
-        layout.scatter(vec![ys]).pop().expect("one output")
+        layout.scatter(ys.iter().map(Vec::as_slice))
     }
 }
 
@@ -80,17 +80,8 @@ impl FlowBackward for Flex {
             let [q, k, v, g] = [q, k, v, g].map(|t| layout.gather(t, s, h));
             Flow::new(&q, &k, &v, layout.n, layout.dh, eps).backward(&v, &g)
         });
-        let (mut dq, mut dk, mut dv) = (vec![], vec![], vec![]);
-        for [a, b, c] in per_head {
-            dq.push(a);
-            dk.push(b);
-            dv.push(c);
-        }
-        let [dq, dk, dv] = layout
-            .scatter(vec![dq, dk, dv])
-            .try_into()
-            .expect("three gradients");
-        (dq, dk, dv)
+        let gradient = |i: usize| layout.scatter(per_head.iter().map(|grads| grads[i].as_slice()));
+        (gradient(0), gradient(1), gradient(2))
     }
 }
 
@@ -185,25 +176,20 @@ impl Layout {
             .collect()
     }
 
-    /// Tensors `[B, N, D]` from per-head rows (in `per_head`'s order), one for each list.
-    fn scatter(&self, lists: Vec<Vec<Vec<f32>>>) -> Vec<FlexTensor> {
-        lists
-            .into_iter()
-            .map(|per_head| {
-                let mut out = vec![0f32; self.b * self.n * self.d];
-                for (j, rows) in per_head.iter().enumerate() {
-                    let (s, h) = (j / self.heads, j % self.heads);
-                    let sample = &mut out[s * self.n * self.d..(s + 1) * self.n * self.d];
-                    for (row, head_row) in sample
-                        .chunks_exact_mut(self.d)
-                        .zip(rows.chunks_exact(self.dh))
-                    {
-                        row[h * self.dh..(h + 1) * self.dh].copy_from_slice(head_row);
-                    }
-                }
-                FlexTensor::from_data(TensorData::new(out, self.shape.clone()))
-            })
-            .collect()
+    /// A tensor `[B, N, D]` from per-head rows (in `per_head`'s order).
+    fn scatter<'a>(&self, per_head: impl Iterator<Item = &'a [f32]>) -> FlexTensor {
+        let mut out = vec![0f32; self.b * self.n * self.d];
+        for (j, rows) in per_head.enumerate() {
+            let (s, h) = (j / self.heads, j % self.heads);
+            let sample = &mut out[s * self.n * self.d..(s + 1) * self.n * self.d];
+            for (row, head_row) in sample
+                .chunks_exact_mut(self.d)
+                .zip(rows.chunks_exact(self.dh))
+            {
+                row[h * self.dh..(h + 1) * self.dh].copy_from_slice(head_row);
+            }
+        }
+        FlexTensor::from_data(TensorData::new(out, self.shape.clone()))
     }
 }
 
@@ -297,14 +283,17 @@ impl Flow {
     /// `y_i = sink_in_i alloc_i (q_i kv)`.
     fn output(&self) -> Vec<f32> {
         let mut y = self.q_kv();
-        let w: Vec<f32> = self
-            .sink_in
+        scale_rows(&mut y, &self.output_weights(), self.dh);
+        y
+    }
+
+    /// `w_i = sink_in_i alloc_i`, the output's per-token weight.
+    fn output_weights(&self) -> Vec<f32> {
+        self.sink_in
             .iter()
             .zip(&self.alloc)
             .map(|(s, a)| s * a)
-            .collect();
-        scale_rows(&mut y, &w, self.dh);
-        y
+            .collect()
     }
 
     /// `q kv`: `n` rows of `dh`.
@@ -351,13 +340,7 @@ impl Flow {
         let (mut dq, mut dk, mut dv) = (vec![0f32; n * dh], vec![0f32; n * dh], vec![0f32; n * dh]);
         // y_i = w_i u_i, u_i = q_i kv, w_i = sink_in_i alloc_i
         let u = self.q_kv();
-        let w: Vec<f32> = self
-            .sink_in
-            .iter()
-            .zip(&self.alloc)
-            .map(|(s, a)| s * a)
-            .collect();
-        let wg = scaled_rows(g, &w, dh);
+        let wg = scaled_rows(g, &self.output_weights(), dh);
         let mut d_sink_in = vec![0f32; n];
         let mut d_cons_sink = vec![0f32; n];
         for i in 0..n {
@@ -482,14 +465,6 @@ fn dot_backward(a: &[f32], s: &[f32], d_r: &[f32], eps: f32, da: &mut [f32]) -> 
 /// `(a + eps)·(b + eps)`.
 fn dot(a: &[f32], b: &[f32], eps: f32) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x + eps) * (y + eps)).sum()
-}
-
-fn column_sums(rows: &[f32], width: usize) -> Vec<f32> {
-    let mut sum = vec![0f32; width];
-    for row in rows.chunks_exact(width) {
-        axpy(&mut sum, 1.0, row);
-    }
-    sum
 }
 
 /// `Σ_i w_i row_i`.
