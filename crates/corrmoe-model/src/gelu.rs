@@ -40,20 +40,11 @@ pub trait GeluOps: Backend {
 
 impl GeluOps for Flex {
     fn gelu_exact(x: FlexTensor) -> FlexTensor {
-        map_f32(&[x], |out, [xs]| {
-            for (y, &x) in out.iter_mut().zip(xs) {
-                *y = x * cdf(x);
-            }
-        })
+        map_f32(&[x], |out, [xs]| kernel::forward(out, xs))
     }
 
     fn gelu_exact_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
-        map_f32(&[x, grad], |out, [xs, gs]| {
-            for ((y, &x), &g) in out.iter_mut().zip(xs).zip(gs) {
-                let density = FRAC_1_SQRT_2PI * exp(-0.5 * x * x);
-                *y = g * (cdf(x) + x * density);
-            }
-        })
+        map_f32(&[x, grad], |out, [xs, gs]| kernel::backward(out, xs, gs))
     }
 }
 
@@ -87,8 +78,6 @@ impl<B: Backend + GeluOps, C: CheckpointStrategy> GeluOps for Autodiff<B, C> {
     }
 }
 
-const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
-
 /// A fresh contiguous f32 tensor shaped as the inputs, written by `f` one chunk of 16 Ki
 /// elements at a time (the same range of every input beside it) on rayon's threads.
 fn map_f32<const N: usize>(
@@ -111,50 +100,164 @@ fn map_f32<const N: usize>(
     FlexTensor::from_data(TensorData::new(out, shape))
 }
 
-/// `Φ(x)` in f32, branch-free but for one select, so that loops over it vectorise.
-#[inline(always)]
-fn cdf(x: f32) -> f32 {
-    // Φ(x) = erfc(-x/√2)/2; erfc(z) = t exp(-z² + P(t)), t = 1/(1 + z/2) for z ≥ 0.
-    const P: [f32; 10] = [
-        -1.265_512_2,
-        1.000_023_7,
-        0.374_091_96,
-        0.096_784_18,
-        -0.186_288_06,
-        0.278_868_07,
-        -1.135_204,
-        1.488_515_9,
-        -0.822_152_2,
-        0.170_872_77,
-    ];
-    let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let p = P.iter().rev().fold(0.0, |acc, &c| acc * t + c);
-    let tail = 0.5 * t * exp(p - z * z);
-    if x >= 0.0 { 1.0 - tail } else { tail }
+/// The element loops. A release build targets baseline x86-64 (SSE2, no fused multiply-add), so
+/// on x86-64 they are compiled a second time for AVX2 + FMA and taken where the CPU has both
+/// (2.3 M elements on one thread: forward 12 -> 4.5 ms, backward 19 -> 5-7 ms).
+mod kernel {
+    /// `out = x Φ(x)`.
+    pub fn forward(out: &mut [f32], xs: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2_fma() {
+            // SAFETY: the CPU has the features `forward_avx2` is compiled for.
+            return unsafe { forward_avx2(out, xs) };
+        }
+        forward_in::<NATIVE_FMA>(out, xs)
+    }
+
+    /// `out = g (Φ(x) + x φ(x))`, the derivative's product with the output gradient.
+    pub fn backward(out: &mut [f32], xs: &[f32], gs: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2_fma() {
+            // SAFETY: as in `forward`.
+            return unsafe { backward_avx2(out, xs, gs) };
+        }
+        backward_in::<NATIVE_FMA>(out, xs, gs)
+    }
+
+    /// Whether the build's own target fuses multiply-adds (aarch64 always does).
+    const NATIVE_FMA: bool = cfg!(any(target_arch = "aarch64", target_feature = "fma"));
+
+    #[cfg(target_arch = "x86_64")]
+    fn avx2_fma() -> bool {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn forward_avx2(out: &mut [f32], xs: &[f32]) {
+        forward_in::<true>(out, xs)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn backward_avx2(out: &mut [f32], xs: &[f32], gs: &[f32]) {
+        backward_in::<true>(out, xs, gs)
+    }
+
+    /// The loops, with multiply-adds fused (`FMA`) or not: inlined into their callers, so that
+    /// they are compiled with the callers' target features.
+    #[inline(always)]
+    pub(super) fn forward_in<const FMA: bool>(out: &mut [f32], xs: &[f32]) {
+        for (y, &x) in out.iter_mut().zip(xs) {
+            *y = x * cdf::<FMA>(x);
+        }
+    }
+
+    #[inline(always)]
+    pub(super) fn backward_in<const FMA: bool>(out: &mut [f32], xs: &[f32], gs: &[f32]) {
+        const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+        for ((y, &x), &g) in out.iter_mut().zip(xs).zip(gs) {
+            let density = FRAC_1_SQRT_2PI * exp::<FMA>(-0.5 * x * x);
+            *y = g * madd::<FMA>(x, density, cdf::<FMA>(x));
+        }
+    }
+
+    /// `Φ(x)` in f32, branch-free but for one select, so that loops over it vectorise.
+    #[inline(always)]
+    fn cdf<const FMA: bool>(x: f32) -> f32 {
+        // Φ(x) = erfc(-x/√2)/2; erfc(z) = t exp(-z² + P(t)), t = 1/(1 + z/2) for z ≥ 0.
+        const P: [f32; 10] = [
+            -1.265_512_2,
+            1.000_023_7,
+            0.374_091_96,
+            0.096_784_18,
+            -0.186_288_06,
+            0.278_868_07,
+            -1.135_204,
+            1.488_515_9,
+            -0.822_152_2,
+            0.170_872_77,
+        ];
+        let z = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+        let t = 1.0 / (1.0 + 0.5 * z);
+        let p = P.iter().rev().fold(0.0, |acc, &c| madd::<FMA>(acc, t, c));
+        let tail = 0.5 * t * exp::<FMA>(p - z * z);
+        if x >= 0.0 { 1.0 - tail } else { tail }
+    }
+
+    /// `e^y` for `y < 88` (flushed to 0 below -87): `2^n e^r` with `|r| ≤ ln 2 / 2` and a degree-7
+    /// Taylor polynomial (error below 6e-9 relative), built from the bits so that it vectorises.
+    #[inline(always)]
+    fn exp<const FMA: bool>(y: f32) -> f32 {
+        const LN2_HI: f32 = 0.693_145_75;
+        const LN2_LO: f32 = 1.428_606_8e-6;
+        const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer.
+        let y = y.max(-87.0);
+        // `big`'s low mantissa bits hold n: integer arithmetic on them vectorises where the
+        // saturating `n as i32` took a scalar conversion per element
+        let big = madd::<FMA>(y, std::f32::consts::LOG2_E, ROUND);
+        let n = big - ROUND;
+        let r = (y - n * LN2_HI) - n * LN2_LO;
+        const INV_FACTORIAL: [f32; 8] = [
+            1.0,
+            1.0,
+            1.0 / 2.0,
+            1.0 / 6.0,
+            1.0 / 24.0,
+            1.0 / 120.0,
+            1.0 / 720.0,
+            1.0 / 5040.0,
+        ];
+        let taylor = INV_FACTORIAL
+            .iter()
+            .rev()
+            .fold(0.0, |acc, &c| madd::<FMA>(acc, r, c));
+        // wrapping: an overflow check (debug builds) would keep the loop from vectorising
+        let biased = big
+            .to_bits()
+            .wrapping_sub(ROUND.to_bits())
+            .wrapping_add(127);
+        taylor * f32::from_bits(biased << 23)
+    }
+
+    /// `a b + c`, in one rounding where `FMA` (`mul_add` without the instruction is a libm call).
+    #[inline(always)]
+    fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+        if FMA { a.mul_add(b, c) } else { a * b + c }
+    }
 }
 
-/// `e^y` for `y < 88` (flushed to 0 below -87): `2^n e^r` with `|r| ≤ ln 2 / 2` and a degree-7
-/// Taylor polynomial (error below 6e-9 relative), built from the bits so that it vectorises.
-#[inline(always)]
-fn exp(y: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer.
-    let y = y.max(-87.0);
-    let n = (y * std::f32::consts::LOG2_E + ROUND) - ROUND;
-    let r = (y - n * LN2_HI) - n * LN2_LO;
-    const INV_FACTORIAL: [f32; 8] = [
-        1.0,
-        1.0,
-        1.0 / 2.0,
-        1.0 / 6.0,
-        1.0 / 24.0,
-        1.0 / 120.0,
-        1.0 / 720.0,
-        1.0 / 5040.0,
-    ];
-    let taylor = INV_FACTORIAL.iter().rev().fold(0.0, |acc, &c| acc * r + c);
-    // wrapping: an overflow check (debug builds) would keep the loop from vectorising
-    taylor * f32::from_bits(((n as i32).wrapping_add(127) as u32) << 23)
+#[cfg(test)]
+mod tests {
+    use super::kernel::{backward_in, forward_in};
+
+    /// The variant a CPU does not take is tested here: both against each other (the integration
+    /// test holds the one taken against f64).
+    #[test]
+    fn fused_and_unfused_loops_agree() {
+        let xs: Vec<f32> = (0..24_001).map(|i| -12.0 + i as f32 * 1e-3).collect();
+        let gs: Vec<f32> = xs.iter().map(|x| 0.3 - 0.1 * x).collect();
+        let run = |fma: bool| {
+            let (mut y, mut dx) = (vec![0f32; xs.len()], vec![0f32; xs.len()]);
+            if fma {
+                forward_in::<true>(&mut y, &xs);
+                backward_in::<true>(&mut dx, &xs, &gs);
+            } else {
+                forward_in::<false>(&mut y, &xs);
+                backward_in::<false>(&mut dx, &xs, &gs);
+            }
+            (y, dx)
+        };
+        let (fused, plain) = (run(true), run(false));
+        for (i, &x) in xs.iter().enumerate() {
+            let tol = 1e-6 * (1.0 + x * x);
+            let y = (fused.0[i], plain.0[i]);
+            assert!(
+                (y.0 - y.1).abs() <= tol * y.1.abs().max(1e-30),
+                "gelu({x}): {y:?}"
+            );
+            let dx = (fused.1[i], plain.1[i]);
+            assert!((dx.0 - dx.1).abs() <= 1e-6, "gelu'({x}): {dx:?}");
+        }
+    }
 }
