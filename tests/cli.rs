@@ -267,7 +267,7 @@ fn check_args(device: &str) -> Vec<&str> {
 fn assert_check_passes(mut cmd: std::process::Command) -> String {
     let text = ok(&run(&mut cmd));
     for row in [
-        "| kNN graph of the input (k=9), indices differing |",
+        "| kNN graph of the input (k=9), neighbour distances |",
         "| stage 1 logits w0 |",
         "| stage 2 logits w1 |",
         "| E-hat (1 - |cos|, worst pair) |",

@@ -35,7 +35,7 @@ pub struct CheckArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 500)]
     pub n: usize,
-    /// Largest accepted relative L2 error (and fraction of differing indices). f32 rounding
+    /// Largest accepted relative L2 error. f32 rounding
     /// leaves about 1e-5 in the outputs and 2e-3 in single gradients (measured on lavapipe); the
     /// kernel bugs this found were off by 0.6 and 10^4.
     #[arg(long, default_value_t = 1e-2)]
@@ -57,6 +57,31 @@ pub fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
 pub fn differing(a: &[i64], b: &[i64]) -> f64 {
     let n = a.iter().zip(b).filter(|(x, y)| x != y).count();
     n as f64 / a.len().max(1) as f64
+}
+
+/// How far the neighbour lists `b` are from `a` (both `[B, N, k]`, nearest first, indices within
+/// each sample, of the points `xs` shaped `[B, N, C]`): the relative L2 distance of the exact squared distances they list, slot by
+/// slot. Matrix products in TF32 (cubecl's choice for f32 on tensor cores, as PyTorch's
+/// `allow_tf32`) move near-ties across slots: that changes indices, not distances. A wrong
+/// kernel picks far points.
+pub fn neighbour_distances(xs: &[f32], [_, n, c]: [usize; 3], a: &[i64], b: &[i64]) -> f64 {
+    let k = a.len() * c / xs.len();
+    let distances = |graph: &[i64]| -> Vec<f32> {
+        graph
+            .iter()
+            .enumerate()
+            .map(|(slot, &j)| {
+                let i = slot / k;
+                let j = i / n * n + j as usize;
+                let (p, q) = (&xs[i * c..(i + 1) * c], &xs[j * c..(j + 1) * c]);
+                p.iter()
+                    .zip(q)
+                    .map(|(u, v)| (*u as f64 - *v as f64).powi(2))
+                    .sum::<f64>() as f32
+            })
+            .collect()
+    };
+    rel_l2(&distances(a), &distances(b))
 }
 
 fn ints<const D: usize>(t: Tensor<D, Int>) -> anyhow::Result<Vec<i64>> {
@@ -164,9 +189,14 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
     let (xs_d, ..) = batch_tensors(&batch, &target);
     let k = exp.model.k[0];
     let graph = |xs: &Tensor<3>| ints(knn_indices(xs.clone().detach(), k));
+    let (graph_c, graph_d) = (graph(&xs_c)?, graph(&xs_d)?);
+    println!(
+        "| kNN graph of the input (k={k}), indices differing | {:.2e} | |",
+        differing(&graph_c, &graph_d)
+    );
     report.row(
-        &format!("kNN graph of the input (k={k}), indices differing"),
-        differing(&graph(&xs_c)?, &graph(&xs_d)?),
+        &format!("kNN graph of the input (k={k}), neighbour distances"),
+        neighbour_distances(&to_host(xs_c.clone())?, xs_c.dims(), &graph_c, &graph_d),
     );
 
     let model_c = CorrMoe::new(&exp.model, &cpu.clone().autodiff());
@@ -237,5 +267,25 @@ mod tests {
         assert!(report.failed.is_empty());
         report.row("far", 1e-2);
         assert_eq!(report.failed, ["far"]);
+    }
+
+    #[test]
+    fn neighbour_distances_forgive_near_ties_not_far_points() {
+        // two samples of four points on a line (C = 1), k = 2; indices within each sample
+        let xs = [0.0, 1.0, 1.001, 5.0, 10.0, 11.0, 12.0, 11.001];
+        let graph = [0, 1, 1, 2, 2, 1, 3, 2, 0, 1, 1, 3, 2, 3, 3, 1];
+        assert_eq!(neighbour_distances(&xs, [2, 4, 1], &graph, &graph), 0.0);
+        // point 0's second neighbour: 2 for 1 (a near-tie), then the far point 3 instead
+        let mut tie = graph;
+        tie[1] = 2;
+        assert!(neighbour_distances(&xs, [2, 4, 1], &graph, &tie) < 1e-3);
+        let mut far = graph;
+        far[1] = 3;
+        assert!(neighbour_distances(&xs, [2, 4, 1], &graph, &far) > 0.1);
+        // in the second sample, 3 for 1 is a near-tie of its own points (11.001 for 11), not
+        // of the first sample's (5 for 1)
+        let mut other = graph;
+        other[9] = 3;
+        assert!(neighbour_distances(&xs, [2, 4, 1], &graph, &other) < 1e-3);
     }
 }
