@@ -26,8 +26,10 @@ BIN=/tmp/corrmoe-launch BASE=/tmp/corrmoe-base
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 
 # cubecl keeps compiled kernels (PTX; switched on here by cubecl.toml) and autotune results under
-# target/environment. It is saved to $OUT after every stage; carried back as .device/cubecl-env.tar,
-# it spares the next machine the first steps' compilation and tuning.
+# target/environment. It is saved to $OUT after every stage, xz-compressed in parts of 15 MiB
+# ($OUT takes files of at most 16 MiB; the tar was 50 MiB after 330 kernels); moved to .device/
+# and carried, the parts spare the next machine the kernels and tunings of this one (a first
+# step at B=32, N=2000 spends minutes tuning the matrix products: docs/performance.md).
 # Every compilation and tuning decision is logged (one line each) to $OUT/cubecl.log, so the notes
 # can say where first steps spend their time; `cubecl_toml EXTRA` appends sections (the profile).
 cubecl_toml() {
@@ -35,8 +37,15 @@ cubecl_toml() {
   printf '[autotune.logger]\nlevel = "minimal"\nfile = "%s"\nappend = true\n%s' "$OUT/cubecl.log" "${1:-}" >> cubecl.toml
 }
 cubecl_toml
-[ -f .device/cubecl-env.tar ] && mkdir -p target && tar -xf .device/cubecl-env.tar -C target
-save_cache() { [ -d target/environment ] && tar -cf "$OUT/cubecl-env.tar" -C target environment; }
+if ls .device/cubecl-env.txz.part-* >/dev/null 2>&1; then
+  mkdir -p target && cat .device/cubecl-env.txz.part-* | xz -dc | tar -x -C target
+  echo "cubecl cache from an earlier machine: $(du -sh target/environment | cut -f1)"
+fi
+save_cache() {
+  [ -d target/environment ] || return 0
+  rm -f "$OUT"/cubecl-env.txz.part-*
+  tar -cf - -C target environment | xz -T0 -3 | split -b 15M - "$OUT/cubecl-env.txz.part-"
+}
 
 # The paper's model on synthetic data (B = 32, N = 2000), for the training runs.
 SYN=(--set 'data.source="synthetic"' --set data.n=2000 --set data.synthetic.train_pairs=256
