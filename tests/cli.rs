@@ -296,6 +296,10 @@ fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
     cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu")
         .env("RUST_LOG", "info");
     let text = assert_check_passes(cmd);
+    assert!(
+        text.contains("wgpu: the first steps compile and autotune this GPU's kernels"),
+        "{text}"
+    );
     // cubecl's own log records reach the log, with their source (its autotuner: "Tuning <key>")
     assert!(
         text.lines()

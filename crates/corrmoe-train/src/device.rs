@@ -5,9 +5,14 @@ use corrmoe_config::DeviceSpec;
 
 /// `cpu` is burn's flex backend; `cuda:i` and `wgpu` need builds with those features.
 pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
+    // Said once per process (a run's first steps are silent for minutes otherwise): on an H200
+    // the first step at B=32, N=2000 spent over 260 s tuning matrix products.
     #[cfg(any(feature = "cuda", feature = "wgpu"))]
-    if *spec != DeviceSpec::Cpu {
-        configure_cubecl(|_| ());
+    if *spec != DeviceSpec::Cpu && configure_cubecl(|_| ()).is_some() {
+        eprintln!(
+            "corrmoe: {spec}: the first steps compile and autotune this GPU's kernels, minutes \
+             on a cold cache (README: Building with CUDA); later runs on this machine read the cache"
+        );
     }
     match spec {
         DeviceSpec::Cpu => Ok(Device::flex()),
