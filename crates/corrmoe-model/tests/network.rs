@@ -36,12 +36,11 @@ fn output_shapes_of_both_stages() {
     }
 }
 
-/// Records, for every float parameter, whether backward produced a non-zero gradient.
+/// The L1 norm of every float parameter's gradient, `None` where backward never reached it.
 struct GradProbe<'a> {
     grads: &'a Gradients,
     path: Vec<String>,
-    missing: Vec<String>,
-    seen: usize,
+    norms: Vec<(String, Option<f32>)>,
 }
 
 impl ModuleVisitor for GradProbe<'_> {
@@ -55,19 +54,31 @@ impl ModuleVisitor for GradProbe<'_> {
         if corrmoe_model::network::is_running_stat(self.path.last().unwrap()) {
             return;
         }
-        self.seen += 1;
-        let ok = param
+        let norm = param
             .val()
             .grad(self.grads)
-            .map(|g| values(g.abs().sum()).first().copied().unwrap_or(0.0) > 0.0)
-            .unwrap_or(false);
-        if !ok {
-            self.missing.push(self.path.join("."));
-        }
+            .map(|g| values(g.abs().sum())[0]);
+        self.norms.push((self.path.join("."), norm));
     }
 }
 
-fn params_without_gradient(gate: Gate, top_k: usize) -> (usize, Vec<String>) {
+/// What one backward pass gave the parameters.
+struct GradReport {
+    seen: usize,
+    /// Never reached by backward.
+    unreached: Vec<String>,
+    /// Reached, with a gradient of exactly zero.
+    zero: Vec<String>,
+}
+
+/// A bias's gradient is zero wherever a batch norm follows its layer (the norm subtracts the
+/// batch mean), so it is only float noise that may round to exactly zero: biases are held to
+/// being reached, every other parameter to a non-zero gradient.
+fn is_bias(path: &str) -> bool {
+    path.ends_with(".bias")
+}
+
+fn gradients(gate: Gate, top_k: usize) -> GradReport {
     let device = Device::flex().autodiff();
     // A seeded initialisation and a batch large enough that every expert is routed some samples.
     device.seed(11);
@@ -98,35 +109,61 @@ fn params_without_gradient(gate: Gate, top_k: usize) -> (usize, Vec<String>) {
     let mut probe = GradProbe {
         grads: &grads,
         path: vec![],
-        missing: vec![],
-        seen: 0,
+        norms: vec![],
     };
     model.visit(&mut probe);
-    (probe.seen, probe.missing)
+    let names = |keep: fn(Option<f32>) -> bool| -> Vec<String> {
+        probe
+            .norms
+            .iter()
+            .filter(|(_, n)| keep(*n))
+            .map(|(p, _)| p.clone())
+            .collect()
+    };
+    GradReport {
+        seen: probe.norms.len(),
+        unreached: names(|n| n.is_none()),
+        zero: names(|n| n == Some(0.0)),
+    }
 }
 
 #[test]
 fn every_parameter_gets_a_gradient() {
     // top-3 of 3: every expert serves every sample and the softmax over three logits trains the
     // router. (Under top-2, whether some sample picks each expert depends on the initialisation.)
-    let (seen, missing) = params_without_gradient(Gate::Paper, 3);
-    assert!(seen > 100, "visited {seen} parameters");
-    assert!(missing.is_empty(), "no gradient for {missing:?}");
+    let report = gradients(Gate::Paper, 3);
+    assert!(report.seen > 100, "visited {} parameters", report.seen);
+    assert!(
+        report.unreached.is_empty(),
+        "not reached: {:?}",
+        report.unreached
+    );
+    let zero: Vec<_> = report.zero.iter().filter(|p| !is_bias(p)).collect();
+    assert!(zero.is_empty(), "zero gradient: {zero:?}");
 }
 
 #[test]
 fn the_paper_top1_gate_gives_the_router_no_gradient_and_the_switch_gate_does() {
-    // top-1 masked softmax: the weight is exactly 1, so the router cannot learn (spec 2.8)
-    let (_, missing) = params_without_gradient(Gate::Paper, 1);
     let routers = |m: &[String]| m.iter().filter(|p| p.contains(".moe.router")).count();
-    assert_eq!(routers(&missing), 4 * 2, "{missing:?}"); // router1/2 weight+bias, 2 layers
-    let (_, missing) = params_without_gradient(Gate::Switch, 1);
-    assert_eq!(routers(&missing), 0, "{missing:?}");
-    // what else may go without gradient under top-1 is an expert that no token chose
-    assert!(
-        missing.iter().all(|p| p.contains(".moe.experts.")),
-        "{missing:?}"
-    );
+    // top-1 masked softmax: the weight is exactly 1, so the router cannot learn (spec 2.8)
+    let paper = gradients(Gate::Paper, 1);
+    assert_eq!(routers(&paper.zero), 4 * 2, "{:?}", paper.zero); // router1/2 weight+bias, 2 layers
+    let switch = gradients(Gate::Switch, 1);
+    assert_eq!(routers(&switch.zero), 0, "{:?}", switch.zero);
+    for report in [paper, switch] {
+        // what else may go without gradient under top-1 is an expert that no token chose
+        let unreached = &report.unreached;
+        assert!(
+            unreached.iter().all(|p| p.contains(".moe.experts.")),
+            "{unreached:?}"
+        );
+        let zero: Vec<_> = report
+            .zero
+            .iter()
+            .filter(|p| !p.contains(".moe.router") && !is_bias(p))
+            .collect();
+        assert!(zero.is_empty(), "zero gradient: {zero:?}");
+    }
 }
 
 #[test]
