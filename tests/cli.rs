@@ -294,23 +294,19 @@ fn check_on_the_gpu_code_path_over_lavapipe_agrees_with_the_cpu() {
     let tmp = lavapipe_dir();
     let mut cmd = command(&check_args("wgpu"), tmp.path());
     cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu")
-        .env("RUST_LOG", "info");
+        .env("RUST_LOG", "info,cubecl_wgpu=debug");
     let text = assert_check_passes(cmd);
+    assert!(text.contains("wgpu: the first steps compile"), "{text}");
+    // cubecl's own log records reach the log, with their source (the adapter request's flags)
     assert!(
-        text.contains("wgpu: the first steps compile and autotune this GPU's kernels"),
-        "{text}"
-    );
-    // cubecl's own log records reach the log, with their source (its autotuner: "Tuning <key>")
-    assert!(
-        text.lines()
-            .any(|l| l.contains("cubecl_runtime::tune") && l.contains("Tuning")),
-        "no cubecl log record under RUST_LOG=info in\n{text}"
+        text.lines().any(|l| l.contains("cubecl_wgpu::runtime")),
+        "no cubecl log record under RUST_LOG=cubecl_wgpu=debug in\n{text}"
     );
 }
 
-/// A working directory for a cold run over lavapipe. cubecl reads cubecl.toml from it: the least
-/// autotuning there is (one sample per candidate, no persistent cache) takes the cold run of
-/// `check` from 11.5 to 4.5 minutes.
+/// A working directory for a cold run over lavapipe. cubecl reads cubecl.toml from it: in a build
+/// with `autotune`, the least autotuning there is (one sample per candidate, no persistent cache)
+/// takes the cold run of `check` from 11.5 to 4.5 minutes.
 #[cfg(feature = "wgpu")]
 fn lavapipe_dir() -> tempfile::TempDir {
     let tmp = tempfile::tempdir().unwrap();

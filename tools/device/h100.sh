@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm sparse base profile phases torch train pretrain nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm tuned sparse base profile phases torch train pretrain nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried; tools/device/prepare.sh makes them). Results go to $OUT.
@@ -80,6 +80,15 @@ for stage in "$@"; do
       # The paper's sparse dispatch (each expert on its own tokens; shapes change every step).
       timeout ${SPARSE_LIMIT:-150} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --set 'model.dispatch="sparse"' --json "$OUT/sparse_bench.json" 2>&1 | tee "$OUT/sparse_bench.txt" ;;
+    tuned)
+      # The build with cubecl's autotuning (prepare.sh with AUTOTUNE=1), cold: its first step and,
+      # if it gets there, its steady step against the default build's (`opt`).
+      # Run outside the repository, so that its kernel cache (~/.cache/cubecl) is its own.
+      mkdir -p /tmp/tuned && sed "s#$OUT/cubecl.log#$OUT/cubecl-tuned.log#" cubecl.toml > /tmp/tuned/cubecl.toml
+      xz -dc .device/bin/autotune.xz > /tmp/corrmoe-tuned && chmod +x /tmp/corrmoe-tuned &&
+        (cd /tmp/tuned && timeout ${TUNED_LIMIT:-300} /tmp/corrmoe-tuned bench --device cuda \
+          --batch 32 --n 2000 --steps 10 --warmup 3 --json "$OUT/tuned_bench.json") 2>&1 |
+        tee "$OUT/tuned_bench.txt" ;;
     base)
       # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
       timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \

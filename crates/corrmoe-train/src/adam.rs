@@ -34,25 +34,25 @@ impl Adam {
     /// Updates the moments with `grads` and returns each bucket's parameter delta, `lr * update`.
     pub fn step(&mut self, lr: f64, grads: &[Tensor<1>]) -> Vec<Tensor<1>> {
         self.time += 1;
-        let (m, v) = match self.moments.take() {
-            Some((m, v)) => (
-                m.into_iter()
-                    .zip(grads)
-                    .map(|(m, g)| m * BETA_1 + g.clone() * (1.0 - BETA_1))
-                    .collect::<Vec<_>>(),
-                v.into_iter()
-                    .zip(grads)
-                    .map(|(v, g)| v * BETA_2 + g.clone().square() * (1.0 - BETA_2))
-                    .collect::<Vec<_>>(),
-            ),
-            None => (
-                grads.iter().map(|g| g.clone() * (1.0 - BETA_1)).collect(),
-                grads
-                    .iter()
-                    .map(|g| g.clone().square() * (1.0 - BETA_2))
-                    .collect(),
-            ),
-        };
+        // Zero moments before the first step: the same update (and the same fused kernels on a
+        // GPU) at every step, so that one warm-up step leaves nothing to compile.
+        let (m, v) = self.moments.take().unwrap_or_else(|| {
+            let zeros = |g: &Tensor<1>| Tensor::zeros(g.dims(), &g.device());
+            (
+                grads.iter().map(zeros).collect(),
+                grads.iter().map(zeros).collect(),
+            )
+        });
+        let m: Vec<_> = m
+            .into_iter()
+            .zip(grads)
+            .map(|(m, g)| m * BETA_1 + g.clone() * (1.0 - BETA_1))
+            .collect();
+        let v: Vec<_> = v
+            .into_iter()
+            .zip(grads)
+            .map(|(v, g)| v * BETA_2 + g.clone().square() * (1.0 - BETA_2))
+            .collect();
         let t = self.time.min(i32::MAX as u64) as i32;
         let correction_2 = (1.0 - BETA_2.powi(t)).sqrt();
         let factor = correction_2 / (1.0 - BETA_1.powi(t)) * lr as f32;

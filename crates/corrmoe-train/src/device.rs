@@ -9,9 +9,14 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
     // the first step at B=32, N=2000 spent over 260 s tuning matrix products.
     #[cfg(any(feature = "cuda", feature = "wgpu"))]
     if *spec != DeviceSpec::Cpu && configure_cubecl(|_| ()).is_some() {
+        let what = if cfg!(feature = "autotune") {
+            "compile and autotune this GPU's kernels, minutes on a cold cache"
+        } else {
+            "compile this GPU's kernels (a build without the `autotune` feature)"
+        };
         eprintln!(
-            "corrmoe: {spec}: the first steps compile and autotune this GPU's kernels, minutes \
-             on a cold cache (README: Building with CUDA); later runs on this machine read the cache"
+            "corrmoe: {spec}: the first steps {what} (README: Building with CUDA); later runs on \
+             this machine read the cache"
         );
     }
     match spec {
