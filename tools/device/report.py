@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """The GPU-step table of docs/performance.md from one `tools/device/h100.sh` run's results.
 
-Usage: report.py DIR   (DIR holds corrmoe_bench.{txt,json}, optionally warm_bench.{txt,json} and
-torch_bench.json, as the `opt`, `warm` and `torch` stages write them). The first step's time is
+Usage: report.py DIR   (DIR holds corrmoe_bench.{txt,json}, optionally warm_bench.{txt,json},
+tuned_bench.{txt,json} and torch_bench.json, as the `opt`, `warm`, `tuned` and `torch` stages
+write them). The first step's time is
 read from bench's progress lines (seconds since launch at the end of training step 1, with what
 it compiled and tuned); steady ms/step, it/s and peak memory from the JSON files. Peak memory is
 what the allocators reserved (cubecl's pools, PyTorch's caching allocator). The ratio is PyTorch's
@@ -40,7 +41,9 @@ def main(d):
     print("| run | command | first step since launch s (kernels / autotunes) | steady ms/step | it/s | peak GiB |")
     print("|---|---|---|---|---|---|")
     base = None
-    for label, name in (("corrmoe, cold", "corrmoe_bench"), ("corrmoe, warm (caches of the cold run)", "warm_bench")):
+    runs = (("corrmoe, cold", "corrmoe_bench"), ("corrmoe, warm (caches of the cold run)", "warm_bench"),
+            ("corrmoe built with autotune, cold", "tuned_bench"))
+    for label, name in runs:
         r = corrmoe(d, name)
         if r is None:
             continue
