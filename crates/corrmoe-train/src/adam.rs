@@ -34,8 +34,8 @@ impl Adam {
     /// Updates the moments with `grads` and returns each bucket's parameter delta, `lr * update`.
     pub fn step(&mut self, lr: f64, grads: &[Tensor<1>]) -> Vec<Tensor<1>> {
         self.time += 1;
-        // Zero moments before the first step: the same update (and the same fused kernels on a
-        // GPU) at every step, so that one warm-up step leaves nothing to compile.
+        // Zero moments before the first step: one update (and one set of fused kernels on a GPU)
+        // for every step; the first step no longer compiles kernels the second does not use.
         let (m, v) = self.moments.take().unwrap_or_else(|| {
             let zeros = |g: &Tensor<1>| Tensor::zeros(g.dims(), &g.device());
             (
