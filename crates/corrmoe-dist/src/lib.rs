@@ -25,6 +25,11 @@ pub use rendezvous::{Rendezvous, RendezvousConfig, StoreServer};
 pub fn visible_gpus() -> usize {
     #[cfg(feature = "cuda")]
     {
+        // cudarc panics where the driver library cannot be opened: a machine without a GPU
+        // SAFETY: only tries to open the library, as cudarc itself would.
+        if !unsafe { cudarc::driver::sys::is_culib_present() } {
+            return 0;
+        }
         cudarc::driver::CudaContext::device_count().map_or(0, |n| n.max(0) as usize)
     }
     #[cfg(not(feature = "cuda"))]

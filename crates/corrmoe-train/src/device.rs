@@ -5,10 +5,47 @@ use corrmoe_config::DeviceSpec;
 
 /// `cpu` is burn's flex backend; `cuda:i` and `wgpu` need builds with those features.
 pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
-    // Said once per process (a run's first steps are silent for minutes otherwise): on an H200
-    // the first step at B=32, N=2000 spent over 260 s tuning matrix products.
-    #[cfg(any(feature = "cuda", feature = "wgpu"))]
-    if *spec != DeviceSpec::Cpu && configure_cubecl(|_| ()).is_some() {
+    match spec {
+        DeviceSpec::Cpu => Ok(Device::flex()),
+        #[cfg(feature = "cuda")]
+        DeviceSpec::Cuda(i) => {
+            let gpus = corrmoe_dist::visible_gpus();
+            anyhow::ensure!(
+                *i < gpus,
+                "run.device = \"cuda:{i}\" but this machine has {gpus} CUDA devices{}; pass \
+                 `--device cpu` to run on the CPU",
+                if gpus == 0 {
+                    " (no CUDA driver library, libcuda.so, on the library path, or no GPU)"
+                } else {
+                    ""
+                }
+            );
+            announce_first_steps(spec);
+            Ok(Device::cuda(*i))
+        }
+        #[cfg(not(feature = "cuda"))]
+        DeviceSpec::Cuda(i) => anyhow::bail!(
+            "run.device = \"cuda:{i}\" but this corrmoe was built without CUDA support; \
+             rebuild with `--features cuda` or pass `--device cpu`"
+        ),
+        // wgpu's own choice of adapter; `CUBECL_WGPU_DEFAULT_DEVICE=Cpu` picks lavapipe
+        #[cfg(feature = "wgpu")]
+        DeviceSpec::Wgpu => {
+            announce_first_steps(spec);
+            Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
+        }
+        #[cfg(not(feature = "wgpu"))]
+        DeviceSpec::Wgpu => anyhow::bail!(
+            "run.device = \"wgpu\" but this corrmoe was built without the `wgpu` feature"
+        ),
+    }
+}
+
+/// Said once per process, since a run's first steps on a GPU are silent for minutes otherwise (on
+/// an H200 the first step at B=32, N=2000 spent over 260 s tuning matrix products).
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn announce_first_steps(spec: &DeviceSpec) {
+    if configure_cubecl(|_| ()).is_some() {
         let what = if cfg!(feature = "autotune") {
             "compile and autotune this GPU's kernels, minutes on a cold cache"
         } else {
@@ -18,23 +55,6 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
             "corrmoe: {spec}: the first steps {what} (README: Building with CUDA); later runs on \
              this machine read the cache"
         );
-    }
-    match spec {
-        DeviceSpec::Cpu => Ok(Device::flex()),
-        #[cfg(feature = "cuda")]
-        DeviceSpec::Cuda(i) => Ok(Device::cuda(*i)),
-        #[cfg(not(feature = "cuda"))]
-        DeviceSpec::Cuda(i) => anyhow::bail!(
-            "run.device = \"cuda:{i}\" but this corrmoe was built without CUDA support; \
-             rebuild with `--features cuda` or pass `--device cpu`"
-        ),
-        // wgpu's own choice of adapter; `CUBECL_WGPU_DEFAULT_DEVICE=Cpu` picks lavapipe
-        #[cfg(feature = "wgpu")]
-        DeviceSpec::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
-        #[cfg(not(feature = "wgpu"))]
-        DeviceSpec::Wgpu => anyhow::bail!(
-            "run.device = \"wgpu\" but this corrmoe was built without the `wgpu` feature"
-        ),
     }
 }
 
