@@ -245,6 +245,12 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
         tmp.path(),
     ));
     assert!(bad.contains("model.dispatch"), "{bad}");
+    // a GPU this build (or, in a CUDA build, this machine) lacks: the key and the way out
+    let no_gpu = failed(&launch(&["bench", "--device", "cuda"], tmp.path()));
+    assert!(
+        no_gpu.contains("run.device = \"cuda:0\"") && no_gpu.contains("--device cpu"),
+        "{no_gpu}"
+    );
 }
 
 #[test]
