@@ -286,6 +286,14 @@ fn assert_check_passes(mut cmd: std::process::Command) -> String {
             "{row} in\n{text}"
         );
     }
+    // shown, not judged: the fraction of neighbour indices that differ
+    assert!(
+        text.lines().any(
+            |l| l.starts_with("| kNN graph of the input (k=9), indices differing |")
+                && l.ends_with("| information |")
+        ),
+        "{text}"
+    );
     assert!(text.contains("check passed"), "{text}");
     text
 }

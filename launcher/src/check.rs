@@ -35,9 +35,9 @@ pub struct CheckArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 500)]
     pub n: usize,
-    /// Largest accepted relative L2 error. f32 rounding
-    /// leaves about 1e-5 in the outputs and 2e-3 in single gradients (measured on lavapipe); the
-    /// kernel bugs this found were off by 0.6 and 10^4.
+    /// Largest accepted relative L2 error. f32 rounding leaves about 1e-5 in the outputs and 2e-3
+    /// in single gradients (measured on lavapipe); the kernel bugs this found were off by 0.6 and
+    /// 10^4.
     #[arg(long, default_value_t = 1e-2)]
     pub tolerance: f64,
 }
@@ -60,8 +60,8 @@ pub fn differing(a: &[i64], b: &[i64]) -> f64 {
 }
 
 /// How far the neighbour lists `b` are from `a` (both `[B, N, k]`, nearest first, indices within
-/// each sample, of the points `xs` shaped `[B, N, C]`): the relative L2 distance of the exact squared distances they list, slot by
-/// slot. Matrix products in TF32 (cubecl's choice for f32 on tensor cores, as PyTorch's
+/// each sample, of the points `xs` shaped `[B, N, C]`): the relative L2 distance of the exact
+/// squared distances they list, slot by slot. Matrix products in TF32 (cubecl's choice for f32 on tensor cores, as PyTorch's
 /// `allow_tf32`) move near-ties across slots: that changes indices, not distances. A wrong
 /// kernel picks far points.
 pub fn neighbour_distances(xs: &[f32], [_, n, c]: [usize; 3], a: &[i64], b: &[i64]) -> f64 {
@@ -108,6 +108,11 @@ impl Report {
         if !ok {
             self.failed.push(what.to_string());
         }
+    }
+
+    /// A quantity shown beside the compared ones, not held to the tolerance.
+    fn info(&self, what: &str, value: f64) {
+        println!("| {what} | {value:.2e} | information |");
     }
 
     /// A quantity that is compared only if both devices made the same choice `agree`.
@@ -190,9 +195,9 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
     let k = exp.model.k[0];
     let graph = |xs: &Tensor<3>| ints(knn_indices(xs.clone().detach(), k));
     let (graph_c, graph_d) = (graph(&xs_c)?, graph(&xs_d)?);
-    println!(
-        "| kNN graph of the input (k={k}), indices differing | {:.2e} | |",
-        differing(&graph_c, &graph_d)
+    report.info(
+        &format!("kNN graph of the input (k={k}), indices differing"),
+        differing(&graph_c, &graph_d),
     );
     report.row(
         &format!("kNN graph of the input (k={k}), neighbour distances"),

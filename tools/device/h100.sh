@@ -2,7 +2,8 @@
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
 # Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm tuned sparse base profile phases torch train pretrain nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
-# earlier build to compare with at .device/bin/base.xz) and a copy of ../shared/tools/torch-ref at
+# earlier build to compare with at .device/bin/base.xz, and the build with autotuning for the
+# stage `tuned` at .device/bin/autotune.xz) and a copy of ../shared/tools/torch-ref at
 # .device/torch-ref (all git-ignored, carried; tools/device/prepare.sh makes them). Results go to $OUT.
 set -uo pipefail
 cd "$(dirname "$0")/../.."
