@@ -1,10 +1,11 @@
 //! `corrmoe-launch`: train an experiment (one worker per GPU), run its sweep, evaluate, inspect,
-//! make synthetic data, benchmark.
+//! make synthetic data, benchmark, match photographs, dump reconstructions.
 
 mod bench;
 mod check;
 mod commands;
 mod export;
+mod images;
 mod launch;
 mod prune;
 mod summary;
@@ -83,6 +84,11 @@ enum Command {
     Check(check::CheckArgs),
     /// Prune correspondences with a trained model: inlier mask, weights, E-hat and pose per pair.
     Prune(prune::PruneArgs),
+    /// Two photographs to pruned matches and a pose: SIFT, nearest-neighbour matches, the model,
+    /// the pose; a JSON result and, with `--draw`, a picture.
+    Match(images::MatchArgs),
+    /// Training data from a COLMAP model or a list of posed images, in the OANet/CLNet layout.
+    Dump(images::DumpArgs),
     /// Write a trained model's weights as a self-contained safetensors file.
     Export(export::ExportArgs),
     /// Table of a sweep's members (overrides, final and best validation metrics, throughput),
@@ -138,6 +144,8 @@ fn main() -> ExitCode {
         Some(Command::Bench(args)) => bench::run(&args),
         Some(Command::Check(args)) => check::run(&args),
         Some(Command::Prune(args)) => prune::run(&args),
+        Some(Command::Match(args)) => images::run_match(&args),
+        Some(Command::Dump(args)) => images::run_dump(&args),
         Some(Command::Export(args)) => export::run(&args),
         Some(Command::Summary { sweep_dir }) => summary::run(&sweep_dir),
         None => match &cli.run.experiment {

@@ -16,7 +16,7 @@ use corrmoe_geometry::Pose;
 use corrmoe_model::CorrMoe;
 use corrmoe_train::device::device;
 use corrmoe_train::eval;
-use corrmoe_train::export::load_trained;
+use corrmoe_train::export::{TrainedModel, load_trained};
 use corrmoe_train::inspect::param_digest;
 use corrmoe_train::predict::predict_pairs;
 use corrmoe_train::trainer::min_points;
@@ -73,7 +73,7 @@ pub struct Input {
 }
 
 impl Input {
-    fn n(&self) -> usize {
+    pub fn n(&self) -> usize {
         self.xs.len() / 4
     }
 
@@ -130,14 +130,7 @@ pub fn run(args: &PruneArgs) -> anyhow::Result<()> {
     let cfg = &trained.experiment.eval;
     let pruned = prune(&model, &pairs, cfg, args.ransac, args.batch, &dev)?;
 
-    let header = json!({
-        "model": trained.file.display().to_string(),
-        "iteration": trained.iteration,
-        "param_digest": param_digest(&model),
-        "input": args.input.display().to_string(),
-        "pose_threshold": cfg.pose_threshold,
-        "inlier_threshold": cfg.inlier_threshold,
-    });
+    let header = header(&trained, &model, json!(args.input.display().to_string()));
     commit(&args.output, |tmp| match format {
         Format::Json => write_json(tmp, header, &pairs, &pruned, &skipped),
         Format::Hdf5 => write_hdf5(tmp, &header, &pairs, &pruned, &skipped),
@@ -155,6 +148,19 @@ pub fn run(args: &PruneArgs) -> anyhow::Result<()> {
         args.output.display()
     );
     Ok(())
+}
+
+/// What every result file says first: the model, its weights' digest, the input, the thresholds.
+pub fn header(trained: &TrainedModel, model: &CorrMoe, input: Value) -> Value {
+    let cfg = &trained.experiment.eval;
+    json!({
+        "model": trained.file.display().to_string(),
+        "iteration": trained.iteration,
+        "param_digest": param_digest(model),
+        "input": input,
+        "pose_threshold": cfg.pose_threshold,
+        "inlier_threshold": cfg.inlier_threshold,
+    })
 }
 
 /// The network and `eval`'s pose paths on `pairs`, in their order; equal-N pairs share a pass of
@@ -212,7 +218,7 @@ pub fn prune(
 }
 
 /// A pair left out under `--skip-invalid`.
-struct Skipped {
+pub struct Skipped {
     index: usize,
     name: Option<String>,
     n: usize,
@@ -258,7 +264,12 @@ fn read_input(args: &PruneArgs, min: usize) -> anyhow::Result<(Vec<Input>, Vec<S
             })?;
         }
     } else {
-        let (k1, k2) = intrinsics(args)?;
+        let (k1, k2) = intrinsics(args.k1.as_deref(), args.k2.as_deref(), args.cameras.as_deref())?
+            .with_context(|| {
+                format!(
+                    "{file}: pixel matches need the intrinsics of both images: --k1 and --k2, or --cameras"
+                )
+            })?;
         let (inv1, inv2) = (inverse(&k1, "image 1")?, inverse(&k2, "image 2")?);
         let xs = read_matches(&args.input)?
             .into_iter()
@@ -283,7 +294,7 @@ fn read_input(args: &PruneArgs, min: usize) -> anyhow::Result<(Vec<Input>, Vec<S
 }
 
 /// The numbers of a text line (whitespace or commas), up to a `#`.
-fn numbers(line: &str, at: &str) -> anyhow::Result<Vec<f64>> {
+pub fn numbers(line: &str, at: &str) -> anyhow::Result<Vec<f64>> {
     let text = line.split('#').next().unwrap_or("");
     text.split(|c: char| c == ',' || c.is_whitespace())
         .filter(|s| !s.is_empty())
@@ -295,7 +306,7 @@ fn numbers(line: &str, at: &str) -> anyhow::Result<Vec<f64>> {
 }
 
 /// The non-empty lines of a text file as numbers, each with its `file:line` label.
-fn number_lines(path: &Path) -> anyhow::Result<Vec<(String, Vec<f64>)>> {
+pub fn number_lines(path: &Path) -> anyhow::Result<Vec<(String, Vec<f64>)>> {
     let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -320,7 +331,7 @@ fn read_matches(path: &Path) -> anyhow::Result<Vec<[f64; 4]>> {
 }
 
 /// K from `fx fy cx cy` or its nine entries row by row.
-fn camera(v: &[f64], at: &str) -> anyhow::Result<Matrix3<f64>> {
+pub fn camera(v: &[f64], at: &str) -> anyhow::Result<Matrix3<f64>> {
     match *v {
         [fx, fy, cx, cy] => Ok(Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0)),
         _ if v.len() == 9 => Ok(Matrix3::from_row_slice(v)),
@@ -331,8 +342,13 @@ fn camera(v: &[f64], at: &str) -> anyhow::Result<Matrix3<f64>> {
     }
 }
 
-fn intrinsics(args: &PruneArgs) -> anyhow::Result<(Matrix3<f64>, Matrix3<f64>)> {
-    if let Some(path) = &args.cameras {
+/// The intrinsics given by `--cameras` (two lines) or by `--k1` and `--k2`; `None` if neither.
+pub fn intrinsics(
+    k1: Option<&str>,
+    k2: Option<&str>,
+    cameras: Option<&Path>,
+) -> anyhow::Result<Option<(Matrix3<f64>, Matrix3<f64>)>> {
+    if let Some(path) = cameras {
         let lines = number_lines(path)?;
         ensure!(
             lines.len() == 2,
@@ -340,25 +356,24 @@ fn intrinsics(args: &PruneArgs) -> anyhow::Result<(Matrix3<f64>, Matrix3<f64>)> 
             path.display(),
             lines.len()
         );
-        return Ok((
+        return Ok(Some((
             camera(&lines[0].1, &lines[0].0)?,
             camera(&lines[1].1, &lines[1].0)?,
-        ));
+        )));
     }
-    match (&args.k1, &args.k2) {
-        (Some(k1), Some(k2)) => Ok((
+    match (k1, k2) {
+        (Some(k1), Some(k2)) => Ok(Some((
             camera(&numbers(k1, "--k1")?, "--k1")?,
             camera(&numbers(k2, "--k2")?, "--k2")?,
-        )),
-        _ => bail!(
-            "{}: pixel matches need the intrinsics of both images: --k1 and --k2, or --cameras",
-            args.input.display()
-        ),
+        ))),
+        (None, None) => Ok(None),
+        (Some(_), None) => bail!("--k1 is given without --k2: give the intrinsics of both images"),
+        (None, Some(_)) => bail!("--k2 is given without --k1: give the intrinsics of both images"),
     }
 }
 
 /// K^-1, so `K^-1 [x y 1]` normalises a pixel as the training dumps are normalised.
-fn inverse(k: &Matrix3<f64>, which: &str) -> anyhow::Result<Matrix3<f64>> {
+pub fn inverse(k: &Matrix3<f64>, which: &str) -> anyhow::Result<Matrix3<f64>> {
     ensure!(
         k[(2, 0)] == 0.0 && k[(2, 1)] == 0.0 && k[(2, 2)] == 1.0,
         "the intrinsics of {which} must end in the row `0 0 1`"
@@ -369,7 +384,7 @@ fn inverse(k: &Matrix3<f64>, which: &str) -> anyhow::Result<Matrix3<f64>> {
 
 /// Writes through `write` into a temporary file next to `path`, fsyncs it and renames it over
 /// `path`; on failure the temporary file is removed, so nothing partial is ever left.
-fn commit(path: &Path, write: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
+pub fn commit(path: &Path, write: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
     let name = path
         .file_name()
         .with_context(|| format!("{} names no file", path.display()))?;
@@ -398,21 +413,33 @@ fn matrix_json(m: &Matrix3<f64>) -> Value {
     )
 }
 
-fn pose_json(pose: &Option<Pose>) -> Value {
+pub fn pose_json(pose: &Option<Pose>) -> Value {
     match pose {
         Some(p) => json!({"r": matrix_json(&p.r), "t": [p.t.x, p.t.y, p.t.z]}),
         None => Value::Null,
     }
 }
 
-/// JSON: the header's keys, `pairs` (one object per pruned pair, input order) and `skipped`.
 fn write_json(
     path: &Path,
-    mut doc: Value,
+    doc: Value,
     pairs: &[Input],
     pruned: &[Pruned],
     skipped: &[Skipped],
 ) -> anyhow::Result<()> {
+    write_json_value(path, &json_doc(doc, pairs, pruned, skipped))
+}
+
+/// Pretty JSON with a final newline.
+pub fn write_json_value(path: &Path, doc: &Value) -> anyhow::Result<()> {
+    let mut text = serde_json::to_string_pretty(doc)?;
+    text.push('\n');
+    Ok(fs::write(path, text)?)
+}
+
+/// The result document: the header's keys, `pairs` (one object per pruned pair, input order) and
+/// `skipped`.
+pub fn json_doc(mut doc: Value, pairs: &[Input], pruned: &[Pruned], skipped: &[Skipped]) -> Value {
     let results: Vec<Value> = pairs
         .iter()
         .zip(pruned)
@@ -442,9 +469,7 @@ fn write_json(
             .map(|s| json!({"index": s.index, "name": s.name, "n": s.n}))
             .collect::<Vec<_>>()
     );
-    let mut text = serde_json::to_string_pretty(&doc)?;
-    text.push('\n');
-    Ok(fs::write(path, text)?)
+    doc
 }
 
 fn str_attr(loc: &hdf5::Location, key: &str, value: &str) -> anyhow::Result<()> {

@@ -16,6 +16,46 @@ const RS: &str = "Rs";
 const TS: &str = "ts";
 const SCENE_NAMES: &str = "scene_names";
 const PAIR_NAMES: &str = "pair_names";
+const RATIOS: &str = "ratios";
+const MUTUALS: &str = "mutuals";
+const KP1S: &str = "kp1s";
+const KP2S: &str = "kp2s";
+
+/// OANet's side information of one pair's correspondences, and the keypoints they came from (the
+/// network reads neither; filters, plots and checks do).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SideInfo {
+    /// Lowe's ratio `d1 / d2` of each correspondence.
+    pub ratios: Vec<f32>,
+    /// 1 where the correspondence is a mutual nearest neighbour, else 0.
+    pub mutuals: Vec<f32>,
+    /// `[x, y, size, angle]` in pixels of each correspondence's keypoint in image 1 and image 2
+    /// (as detected: before undistortion).
+    pub kp1s: Vec<[f32; 4]>,
+    pub kp2s: Vec<[f32; 4]>,
+}
+
+impl SideInfo {
+    fn len_matches(&self, n: usize) -> bool {
+        [
+            self.ratios.len(),
+            self.mutuals.len(),
+            self.kp1s.len(),
+            self.kp2s.len(),
+        ]
+        .iter()
+        .all(|&l| l == n)
+    }
+}
+
+/// What a dump may hold besides its pairs.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DumpExtras<'a> {
+    /// Groups `ratios` and `mutuals`, one entry per pair.
+    pub side: Option<&'a [SideInfo]>,
+    /// Root attributes (string-valued): where the data came from and how it was made.
+    pub attributes: &'a [(String, String)],
+}
 
 /// A dump opened for reading. Cheap to clone (HDF5 handles are reference counted).
 #[derive(Clone)]
@@ -279,12 +319,27 @@ fn read_names(
 /// atomically: it is written to a temporary file in the same directory, synced, then renamed,
 /// so a reader never sees a half-written dump.
 pub fn write_dump(path: impl AsRef<Path>, pairs: &[Pair]) -> Result<()> {
+    write_dump_with(path, pairs, DumpExtras::default())
+}
+
+/// [`write_dump`] with side information and attributes.
+pub fn write_dump_with(path: impl AsRef<Path>, pairs: &[Pair], extras: DumpExtras) -> Result<()> {
     let path = path.as_ref();
     for (i, p) in pairs.iter().enumerate() {
         p.check(path, i, 0)?;
     }
+    if let Some(side) = extras.side {
+        let sizes_match = side.len() == pairs.len()
+            && side.iter().zip(pairs).all(|(s, p)| s.len_matches(p.len()));
+        if !sizes_match {
+            return Err(DataError::Config(format!(
+                "{}: the side information does not match the pairs in count or size",
+                path.display()
+            )));
+        }
+    }
     let tmp = temp_path(path);
-    let result = write_file(&tmp, path, pairs).and_then(|()| {
+    let result = write_file(&tmp, path, pairs, extras).and_then(|()| {
         let io = |source| DataError::Io {
             file: path.to_path_buf(),
             source,
@@ -314,7 +369,7 @@ fn temp_path(path: &Path) -> PathBuf {
     path.with_file_name(unique)
 }
 
-fn write_file(tmp: &Path, target: &Path, pairs: &[Pair]) -> Result<()> {
+fn write_file(tmp: &Path, target: &Path, pairs: &[Pair], extras: DumpExtras) -> Result<()> {
     let err = |what: String| {
         let file = target.to_path_buf();
         move |source| DataError::Write { file, what, source }
@@ -368,6 +423,42 @@ fn write_file(tmp: &Path, target: &Path, pairs: &[Pair]) -> Result<()> {
             .create(name)
             .and_then(|ds| ds.write_raw(&values))
             .map_err(err(format!("`{name}`")))?;
+    }
+    if let Some(side) = extras.side {
+        let per_pair: [(&str, fn(&SideInfo) -> (Vec<f32>, usize)); 4] = [
+            (RATIOS, |s| (s.ratios.clone(), 1)),
+            (MUTUALS, |s| (s.mutuals.clone(), 1)),
+            (KP1S, |s| (s.kp1s.iter().flatten().copied().collect(), 4)),
+            (KP2S, |s| (s.kp2s.iter().flatten().copied().collect(), 4)),
+        ];
+        for (name, get) in per_pair {
+            let g = file
+                .create_group(name)
+                .map_err(err(format!("group `{name}`")))?;
+            for (i, s) in side.iter().enumerate() {
+                let (values, width) = get(s);
+                let shape = if width == 1 {
+                    vec![values.len()]
+                } else {
+                    vec![values.len() / width, width]
+                };
+                g.new_dataset::<f32>()
+                    .shape(shape)
+                    .create(i.to_string().as_str())
+                    .and_then(|ds| ds.write_raw(&values))
+                    .map_err(err(format!("`{name}/{i}`")))?;
+            }
+        }
+    }
+    for (key, value) in extras.attributes {
+        let v: VarLenUnicode = value
+            .parse()
+            .map_err(|e: hdf5::types::StringError| hdf5::Error::Internal(e.to_string()))
+            .map_err(err(format!("attribute `{key}`")))?;
+        file.new_attr::<VarLenUnicode>()
+            .create(key.as_str())
+            .and_then(|a| a.write_scalar(&v))
+            .map_err(err(format!("attribute `{key}`")))?;
     }
     drop((xs, ys, rs, ts));
     file.flush()

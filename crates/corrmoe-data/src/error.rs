@@ -90,6 +90,8 @@ pub enum DataError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{}: {reason}", file.display())]
+    Reconstruction { file: PathBuf, reason: String },
     #[error("invalid configuration: {0}")]
     Config(String),
     #[error("cannot start the prefetch thread: {0}")]

@@ -7,12 +7,13 @@ mod error;
 pub mod loader;
 mod pair;
 mod prefetch;
+pub mod reconstruction;
 mod rng;
 pub mod shard;
 mod source;
 pub mod synthetic;
 
-pub use dump::{Dump, write_dump};
+pub use dump::{Dump, DumpExtras, SideInfo, write_dump, write_dump_with};
 pub use error::{DataError, Result};
 pub use loader::{Batch, EvalItem, EvalPairs, Loader, LoaderConfig, LoaderState, VIRTUAL_POINTS};
 pub use pair::{INLIER_THRESHOLD, Pair};

@@ -11,6 +11,7 @@ pub(crate) enum Purpose {
     EpochPermutation = 1,
     Subsample = 2,
     Synthetic = 3,
+    Pairs = 4,
 }
 
 /// A stream keyed by `(purpose, a, b, c)`.

@@ -1,0 +1,239 @@
+//! `corrmoe-launch match`: two photographs to pruned matches and a relative pose. Features and
+//! matches as the training dumps make them (so the model meets what it was trained on), then
+//! `prune`'s network pass and pose paths, then the result file and, if asked, a picture.
+
+use std::path::Path;
+
+use anyhow::ensure;
+use burn::prelude::*;
+use corrmoe_config::DeviceSpec;
+use corrmoe_geometry::Pose;
+use corrmoe_train::device::device;
+use corrmoe_train::export::load_trained;
+use corrmoe_train::trainer::min_points;
+use corrmoe_vision::{MatchPicture, draw_matches, nearest_neighbours};
+use nalgebra::{Matrix3, Vector3};
+use serde_json::json;
+
+use super::MatchArgs;
+use crate::prune::{self, Input, commit, intrinsics, inverse, json_doc, write_json_value};
+
+/// Most kept (green) and rejected (red) matches drawn.
+const DRAWN: (usize, usize) = (250, 100);
+
+pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
+    ensure!(
+        args.output.extension().is_some_and(|e| e == "json"),
+        "--output {}: give a .json file",
+        args.output.display()
+    );
+    if let Some(draw) = &args.draw {
+        ensure!(
+            draw.extension().is_some_and(|e| e == "png"),
+            "--draw {}: give a .png file",
+            draw.display()
+        );
+    }
+    let sift = args.sift.sift()?;
+    let given = intrinsics(
+        args.k1.as_deref(),
+        args.k2.as_deref(),
+        args.cameras.as_deref(),
+    )?;
+    let dev = device(&args.device.parse::<DeviceSpec>()?)?;
+    let trained = load_trained(&args.model, args.best, &dev)?;
+    let min = min_points(&trained.experiment);
+
+    let f1 = sift.detect(&args.image1)?;
+    let f2 = sift.detect(&args.image2)?;
+    ensure!(
+        f1.len() >= min,
+        "{}: SIFT found {} features, so there are {} matches; the network needs at least {min}",
+        args.image1.display(),
+        f1.len(),
+        f1.len()
+    );
+    let guessed = given.is_none();
+    let (k1, k2) =
+        given.unwrap_or_else(|| (default_intrinsics(f1.size), default_intrinsics(f2.size)));
+    if guessed {
+        eprintln!(
+            "note: no intrinsics given (--k1/--k2 or --cameras); using COLMAP's guess: focal 1.2 x the larger image side, principal point at the centre"
+        );
+    }
+    let (inv1, inv2) = (
+        inverse(&k1, &format!("image 1 ({})", args.image1.display()))?,
+        inverse(&k2, &format!("image 2 ({})", args.image2.display()))?,
+    );
+    let matches = nearest_neighbours(&f1, &f2)?;
+    let pixels = matches.pixels(&f1, &f2);
+    let xs = pixels
+        .iter()
+        .flat_map(|&[x1, y1, x2, y2]| {
+            let a = inv1 * Vector3::new(f64::from(x1), f64::from(y1), 1.0);
+            let b = inv2 * Vector3::new(f64::from(x2), f64::from(y2), 1.0);
+            [a.x, a.y, b.x, b.y].map(|v| v as f32)
+        })
+        .collect();
+    let name = |p: &Path| {
+        p.file_name().map_or_else(
+            || p.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
+    };
+    let input = Input {
+        index: 0,
+        name: Some(format!("{} {}", name(&args.image1), name(&args.image2))),
+        scene: None,
+        xs,
+    };
+    let model = trained.model.valid();
+    let cfg = &trained.experiment.eval;
+    let pruned = prune::prune(
+        &model,
+        std::slice::from_ref(&input),
+        cfg,
+        args.ransac,
+        1,
+        &dev,
+    )?;
+    let p = &pruned[0];
+    let kept = p.mask.iter().filter(|&&m| m).count();
+
+    let images = json!([
+        args.image1.display().to_string(),
+        args.image2.display().to_string()
+    ]);
+    let mut doc = json_doc(
+        prune::header(&trained, &model, images),
+        std::slice::from_ref(&input),
+        &pruned,
+        &[],
+    );
+    doc["intrinsics"] = json!({
+        "k1": matrix_rows(&k1),
+        "k2": matrix_rows(&k2),
+        "guessed": guessed,
+        "note": guessed.then_some("COLMAP's default guess: focal 1.2 x the larger image side, principal point at the image centre; the pose is only as good as this guess"),
+    });
+    doc["features"] = json!({
+        "detector": "OpenCV SIFT",
+        "max_features": sift.features,
+        "contrast_threshold": sift.contrast_threshold,
+        "image1": f1.len(),
+        "image2": f2.len(),
+        "image1_size": [f1.size.0, f1.size.1],
+        "image2_size": [f2.size.0, f2.size.1],
+    });
+    let pair = &mut doc["pairs"][0];
+    pair["keypoints"] = json!(pixels);
+    pair["ratio"] = json!(matches.ratio);
+    pair["mutual"] = json!(matches.mutual);
+
+    let pose = p.ransac.unwrap_or(p.pose);
+    let picture = match &args.draw {
+        Some(_) => {
+            let title = title(&input, kept, &pose, args.ransac, guessed, &trained.file);
+            Some(draw_matches(&MatchPicture {
+                image1: &args.image1,
+                image2: &args.image2,
+                matches: &pixels,
+                kept: &p.mask,
+                drawn: DRAWN,
+                title: &title,
+            })?)
+        }
+        None => None,
+    };
+    commit(&args.output, |tmp| write_json_value(tmp, &doc))?;
+    if let (Some(path), Some(png)) = (&args.draw, picture) {
+        if let Err(e) = commit(path, |tmp| Ok(std::fs::write(tmp, &png)?)) {
+            let _ = std::fs::remove_file(&args.output);
+            return Err(e);
+        }
+    }
+    let drawn = args
+        .draw
+        .as_ref()
+        .map(|d| format!(" and {}", d.display()))
+        .unwrap_or_default();
+    eprintln!(
+        "kept {kept} of {} matches; {}; wrote {}{drawn}",
+        input.n(),
+        describe(&pose, args.ransac),
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// COLMAP's guess for a camera it knows nothing about.
+fn default_intrinsics((w, h): (u32, u32)) -> Matrix3<f64> {
+    let f = 1.2 * f64::from(w.max(h));
+    Matrix3::new(
+        f,
+        0.0,
+        f64::from(w) / 2.0,
+        0.0,
+        f,
+        f64::from(h) / 2.0,
+        0.0,
+        0.0,
+        1.0,
+    )
+}
+
+fn matrix_rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
+}
+
+/// The pose in words: rotation angle and translation direction (image 1 to image 2).
+fn describe(pose: &Option<Pose>, ransac: bool) -> String {
+    let how = if ransac {
+        "RANSAC on the kept matches"
+    } else {
+        "the network's E-hat"
+    };
+    match pose {
+        Some(p) => {
+            let angle = ((p.r.trace() - 1.0) / 2.0)
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees();
+            format!(
+                "pose ({how}): rotation {angle:.1} deg, translation direction ({:.2}, {:.2}, {:.2})",
+                p.t.x, p.t.y, p.t.z
+            )
+        }
+        None => format!("no pose ({how} found none)"),
+    }
+}
+
+fn title(
+    input: &Input,
+    kept: usize,
+    pose: &Option<Pose>,
+    ransac: bool,
+    guessed: bool,
+    model: &Path,
+) -> Vec<String> {
+    let model = model
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let n = input.n();
+    vec![
+        format!(
+            "{}: {kept} of {n} matches kept by {model}",
+            input.name.as_deref().unwrap_or_default()
+        ),
+        format!(
+            "green: kept, red: rejected (at most {} and {} of them drawn, evenly sampled)",
+            DRAWN.0, DRAWN.1
+        ),
+        if guessed {
+            "intrinsics guessed (none given): no pose shown".to_string()
+        } else {
+            describe(pose, ransac)
+        },
+    ]
+}

@@ -1,0 +1,137 @@
+//! Photographs in: `match` (two images to pruned matches and a pose) and `dump` (training data
+//! from a reconstruction). The image work is OpenCV's (crate `corrmoe-vision`), built with the
+//! feature `vision`; without it both commands say how to get it.
+
+#[cfg(feature = "vision")]
+mod dump;
+#[cfg(feature = "vision")]
+mod matching;
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+/// SIFT settings, as the OANet/CLNet dump scripts use them.
+#[derive(Args, Clone, Debug)]
+pub struct SiftArgs {
+    /// Most SIFT features per image.
+    #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u32).range(8..=100_000))]
+    pub features: u32,
+    /// SIFT's contrast threshold (OpenCV's default is 0.04; the dumps use 1e-5).
+    #[arg(long, default_value_t = 1e-5)]
+    pub contrast_threshold: f64,
+}
+
+#[derive(Args)]
+pub struct MatchArgs {
+    /// Run directory, checkpoint file, or exported `.safetensors` of the model.
+    pub model: PathBuf,
+    /// The first image.
+    pub image1: PathBuf,
+    /// The second image.
+    pub image2: PathBuf,
+    /// Intrinsics of image 1 in pixels.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    pub k1: Option<String>,
+    /// Intrinsics of image 2 in pixels.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    pub k2: Option<String>,
+    /// Intrinsics of both images: two lines, each `fx fy cx cy` or the nine entries of K.
+    #[arg(long, conflicts_with_all = ["k1", "k2"])]
+    pub cameras: Option<PathBuf>,
+    /// Also estimate the pose with RANSAC on the kept matches.
+    #[arg(long)]
+    pub ransac: bool,
+    /// Result file (`.json`): `prune`'s result for the pair, with the keypoints in pixels.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Also draw the matches (`.png`): kept in green, a sample of the rejected in red.
+    #[arg(long)]
+    pub draw: Option<PathBuf>,
+    /// Use the best checkpoint of a run directory instead of the latest.
+    #[arg(long)]
+    pub best: bool,
+    /// Device for the network: `cpu`, `cuda`, `cuda:<i>`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    #[command(flatten)]
+    pub sift: SiftArgs,
+}
+
+#[derive(Args)]
+pub struct DumpArgs {
+    /// A COLMAP model folder (`cameras`, `images`, `points3D` as `.bin` or `.txt`), e.g. sparse/0.
+    #[arg(long, required_unless_present = "poses", conflicts_with = "poses")]
+    pub colmap: Option<PathBuf>,
+    /// A plain list instead: one image a line, `name fx fy cx cy` (or the nine entries of K),
+    /// R (nine) and t (three), world to camera (`x_cam = R X + t`).
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
+    /// The folder the reconstruction's image names are relative to.
+    #[arg(long)]
+    pub images: PathBuf,
+    /// The dump to write (`.hdf5`/`.h5`).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Scene name recorded for every pair (default: the name of the folder above `sparse/`, or
+    /// of the list file).
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Range of the pairs' relative rotation in degrees.
+    #[arg(long, default_value = "0,60", value_name = "MIN,MAX")]
+    pub rotation: String,
+    /// Least number of 3D points both images must see (where the model has points3D).
+    #[arg(long, default_value_t = 50)]
+    pub min_covisible: usize,
+    /// Most pairs from the scene (a seeded sample of the pairs that qualify).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub pairs: u64,
+    /// Seed of the pair sample.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub sift: SiftArgs,
+}
+
+#[cfg(feature = "vision")]
+pub fn run_match(args: &MatchArgs) -> anyhow::Result<()> {
+    matching::run(args)
+}
+
+#[cfg(feature = "vision")]
+pub fn run_dump(args: &DumpArgs) -> anyhow::Result<()> {
+    dump::run(args)
+}
+
+#[cfg(not(feature = "vision"))]
+pub fn run_match(_: &MatchArgs) -> anyhow::Result<()> {
+    Err(no_vision("match"))
+}
+
+#[cfg(not(feature = "vision"))]
+pub fn run_dump(_: &DumpArgs) -> anyhow::Result<()> {
+    Err(no_vision("dump"))
+}
+
+#[cfg(not(feature = "vision"))]
+fn no_vision(command: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "`{command}` reads photographs through OpenCV, and this corrmoe-launch was built without it: \
+         install libopencv-dev clang libclang-dev and build with `--features vision`"
+    )
+}
+
+#[cfg(feature = "vision")]
+impl SiftArgs {
+    fn sift(&self) -> anyhow::Result<corrmoe_vision::Sift> {
+        anyhow::ensure!(
+            self.contrast_threshold.is_finite() && self.contrast_threshold > 0.0,
+            "--contrast-threshold {}: give a positive number",
+            self.contrast_threshold
+        );
+        Ok(corrmoe_vision::Sift {
+            features: self.features as usize,
+            contrast_threshold: self.contrast_threshold,
+        })
+    }
+}
