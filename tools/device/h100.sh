@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm tuned sparse base profile phases torch train pretrain nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check smoke opt warm tuned sparse base profile phases torch train pretrain real nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz, and the build with autotuning for the
 # stage `tuned` at .device/bin/autotune.xz) and a copy of ../shared/tools/torch-ref at
@@ -104,8 +104,10 @@ for stage in "$@"; do
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
     torch)
+      # CLNet's own files for the mode clnet (never committed): carried in .device/peers/clnet.
+      export CLNET_PEER_DIR="${CLNET_PEER_DIR:-$PWD/.device/peers/clnet}"
       PYTHONUNBUFFERED=1 timeout $((${TORCH_BUDGET:-500} + 30)) python3 .device/torch-ref/bench.py \
-        --B 32 --N 2000 --modes "${TORCH_MODES:-tf32,compile,eager,bf16}" --steps 20 \
+        --B 32 --N 2000 --modes "${TORCH_MODES:-tf32+dense,tf32,compile+tf32,clnet+tf32}" --steps 20 \
         --budget_s "${TORCH_BUDGET:-500}" --json "$OUT/torch_bench.json" 2>&1 | tee "$OUT/torch_bench.txt" ;;
     nccl)
       # The same 30 iterations in one process (no collective) and as a world of one through NCCL.
@@ -146,6 +148,18 @@ for stage in "$@"; do
       [ -f /tmp/pt/checkpoints/best.corrmoe ] && $BIN export /tmp/pt --best --out "$OUT/pretrain-best.safetensors" 2>&1 | tail -2
       last=$(ls /tmp/pt/checkpoints | grep '^ckpt-' | sort | tail -1)
       tar -C /tmp/pt -cf - config.resolved.toml metrics.jsonl tb "checkpoints/$last" | split -b 15M - "$OUT/pt.tar.part-" ;;
+    real)
+      # experiments/real-finetune.toml on the GPU: the shipped model fine-tuned on the real scenes
+      # (tools/data/regenerate.sh; carried slim as .device/data/ by tools/device/slim_dump.py),
+      # the checkpoint chosen by the held-out scene. The launcher's SIGTERM at the time limit
+      # writes a checkpoint; the best weights and the validation log come back.
+      rm -rf /tmp/rf
+      timeout ${REAL_LIMIT:-300} $BIN experiments/real-finetune.toml --device cuda --nproc-per-node 1 \
+        --set 'run.dir="/tmp/rf"' --set 'data.train=".device/data/real-train.hdf5"' \
+        --set 'data.val=".device/data/real-val.hdf5"' --set train.iterations=${REAL_ITERS:-3000} \
+        2>&1 | tee "$OUT/real.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
+      cp /tmp/rf/metrics.jsonl "$OUT/real-metrics.jsonl"
+      $BIN export /tmp/rf --best --out "$OUT/real-best.safetensors" 2>&1 | tail -2 ;;
     nccl-test)
       # corrmoe-dist's NCCL tests (all-reduce values checked against the host mean; 25 MiB timed),
       # built here with `cargo test -p corrmoe-dist --features cuda --release --no-run` and carried

@@ -4,7 +4,7 @@
 //! layout the loader reads, with the source and settings as the file's attributes.
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail, ensure};
 use corrmoe_data::reconstruction::{PairSelection, Reconstruction, View};
@@ -30,67 +30,86 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
         pairs: args.pairs as usize,
         seed: args.seed,
     };
-    let source = args
-        .colmap
-        .as_ref()
-        .or(args.poses.as_ref())
-        .expect("clap requires one");
-    let rec = Reconstruction::read(source)?;
+    let sources: Vec<&PathBuf> = args.colmap.iter().chain(&args.poses).collect();
     ensure!(
-        args.images.is_dir(),
-        "--images {}: no such folder",
-        args.images.display()
+        sources.len() == 1 || (args.images.is_none() && args.scene.is_none()),
+        "--images and --scene name one scene's folder and name; with several scenes each takes \
+         the `images/` folder beside its `sparse/` (or its list's folder) and its folder's name"
     );
-    let scene = args.scene.clone().unwrap_or_else(|| scene_name(source));
-    let chosen = rec.select_pairs(&selection);
-    ensure!(
-        !chosen.is_empty(),
-        "{}: no pair of its {} images qualifies (relative rotation in {:?} degrees{}); widen --rotation{}",
-        source.display(),
-        rec.views.len(),
-        selection.rotation_deg,
-        if rec.has_points {
-            format!(", at least {} co-visible points", selection.min_covisible)
-        } else {
-            String::new()
-        },
-        if rec.has_points {
-            " or lower --min-covisible"
-        } else {
-            ""
+    let mut pairs = Vec::new();
+    let mut side = Vec::new();
+    let mut described = Vec::new();
+    for source in sources {
+        let rec = Reconstruction::read(source)?;
+        let images = args.images.clone().unwrap_or_else(|| image_folder(source));
+        ensure!(
+            images.is_dir(),
+            "{}: no such folder (give the images with --images)",
+            images.display()
+        );
+        let scene = args.scene.clone().unwrap_or_else(|| scene_name(source));
+        let chosen = rec.select_pairs(&selection);
+        ensure!(
+            !chosen.is_empty(),
+            "{}: no pair of its {} images qualifies (relative rotation in {:?} degrees{}); widen --rotation{}",
+            source.display(),
+            rec.views.len(),
+            selection.rotation_deg,
+            if rec.has_points {
+                format!(", at least {} co-visible points", selection.min_covisible)
+            } else {
+                String::new()
+            },
+            if rec.has_points {
+                " or lower --min-covisible"
+            } else {
+                ""
+            }
+        );
+        eprintln!(
+            "{}: scene {scene}, {} images, {} pairs chosen{}",
+            rec.source,
+            rec.views.len(),
+            chosen.len(),
+            if rec.has_points {
+                ""
+            } else {
+                " (no 3D points: co-visibility not used)"
+            }
+        );
+        let progress = bar(chosen.len() as u64, &scene);
+        let mut cache = Views::new(&rec, &images, sift);
+        for &(i, j) in &chosen {
+            let (pair, info) = make_pair(&mut cache, &rec, i, j, &scene)?;
+            pairs.push(pair);
+            side.push(info);
+            progress.inc(1);
         }
-    );
-    eprintln!(
-        "{}: {} images, {} pairs chosen{}",
-        rec.source,
-        rec.views.len(),
-        chosen.len(),
-        if rec.has_points {
-            ""
-        } else {
-            " (no 3D points: co-visibility not used)"
-        }
-    );
-
-    let progress = bar(chosen.len() as u64);
-    let mut cache = Views::new(&rec, &args.images, sift);
-    let mut pairs = Vec::with_capacity(chosen.len());
-    let mut side = Vec::with_capacity(chosen.len());
-    for &(i, j) in &chosen {
-        let (pair, info) = make_pair(&mut cache, &rec, i, j, &scene)?;
-        pairs.push(pair);
-        side.push(info);
-        progress.inc(1);
+        progress.finish_and_clear();
+        described.push(format!(
+            "{scene}: {} (images {})",
+            rec.source,
+            images.display()
+        ));
     }
-    progress.finish_and_clear();
 
     let attributes = [
-        ("source", rec.source.clone()),
-        ("images", args.images.display().to_string()),
-        ("scene", scene.clone()),
-        ("features", format!("OpenCV SIFT, at most {} per image, contrast threshold {}", sift.features, sift.contrast_threshold)),
-        ("matching", "L2 nearest neighbour of every image-1 keypoint; ratios and mutuals are side information, not filters".into()),
-        ("labels", "ys: symmetric epipolar distance under E = [t]x R of the reconstruction's poses, keypoints undistorted and normalised by K".into()),
+        ("source", described.join("; ")),
+        (
+            "features",
+            format!(
+                "OpenCV SIFT, at most {} per image, contrast threshold {}",
+                sift.features, sift.contrast_threshold
+            ),
+        ),
+        (
+            "matching",
+            "L2 nearest neighbour of every image-1 keypoint; ratios and mutuals are side information, not filters".into(),
+        ),
+        (
+            "labels",
+            "ys: symmetric epipolar distance under E = [t]x R of the reconstruction's poses, keypoints undistorted and normalised by K".into(),
+        ),
         ("selection", format!("{selection:?}")),
         ("written_by", format!("corrmoe-launch {}", env!("CARGO_PKG_VERSION"))),
     ]
@@ -113,8 +132,9 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
         .sum();
     let total: usize = pairs.iter().map(Pair::len).sum();
     eprintln!(
-        "wrote {} pairs of scene {scene} to {} ({total} correspondences, {:.1} % labelled inliers)",
+        "wrote {} pairs of {} scene(s) to {} ({total} correspondences, {:.1} % labelled inliers)",
         pairs.len(),
+        described.len(),
         args.out.display(),
         100.0 * inliers as f64 / total.max(1) as f64
     );
@@ -254,33 +274,52 @@ fn rotation_range(s: &str) -> anyhow::Result<(f64, f64)> {
     }
 }
 
-/// `scenes/castle/sparse/0` is scene `castle`; a list file `temple_par.txt` is `temple_par`.
-fn scene_name(source: &Path) -> String {
-    let parts: Vec<String> = source
-        .components()
-        .map(|c| c.as_os_str().to_string_lossy().into_owned())
-        .filter(|c| c != "." && c != "/")
-        .collect();
+/// COLMAP's project layout keeps `images/` beside `sparse/`; a list's images lie beside it.
+fn image_folder(source: &Path) -> PathBuf {
     if source.is_dir() {
-        if let Some(k) = parts.iter().rposition(|p| p == "sparse") {
-            if k > 0 {
-                return parts[k - 1].clone();
+        let mut dir = source;
+        while let Some(parent) = dir.parent() {
+            if dir.file_name().is_some_and(|n| n == "sparse") {
+                return parent.join("images");
             }
+            dir = parent;
         }
-        return parts.last().cloned().unwrap_or_else(|| "scene".into());
+        return source.join("images");
     }
-    source
-        .file_stem()
-        .map_or_else(|| "scene".into(), |s| s.to_string_lossy().into_owned())
+    let folder = source.parent().unwrap_or(Path::new("."));
+    let beside = folder.join("images");
+    if beside.is_dir() {
+        beside
+    } else {
+        folder.to_path_buf()
+    }
 }
 
-fn bar(len: u64) -> ProgressBar {
+/// `scenes/castle/sparse/0` is scene `castle`, a list `templeRing/templeR_par.txt` scene
+/// `templeRing`: the folder that holds the scene.
+fn scene_name(source: &Path) -> String {
+    let source = std::path::absolute(source).unwrap_or_else(|_| source.to_path_buf());
+    let folder = if source.is_dir() {
+        source
+            .ancestors()
+            .find(|d| d.file_name().is_some_and(|n| n == "sparse"))
+            .and_then(Path::parent)
+            .unwrap_or(&source)
+    } else {
+        source.parent().unwrap_or(&source)
+    };
+    folder
+        .file_name()
+        .map_or_else(|| "scene".into(), |n| n.to_string_lossy().into_owned())
+}
+
+fn bar(len: u64, scene: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} pairs ({eta} left)")
             .expect("a valid template")
             .progress_chars("=> "),
     );
-    bar.set_message("dump");
+    bar.set_message(scene.to_owned());
     bar
 }

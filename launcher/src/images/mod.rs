@@ -60,21 +60,23 @@ pub struct MatchArgs {
 
 #[derive(Args)]
 pub struct DumpArgs {
-    /// A COLMAP model folder (`cameras`, `images`, `points3D` as `.bin` or `.txt`), e.g. sparse/0.
-    #[arg(long, required_unless_present = "poses", conflicts_with = "poses")]
-    pub colmap: Option<PathBuf>,
-    /// A plain list instead: one image a line, `name fx fy cx cy` (or the nine entries of K),
-    /// R (nine) and t (three), world to camera (`x_cam = R X + t`).
+    /// A COLMAP model folder (`cameras`, `images`, `points3D` as `.bin` or `.txt`), e.g.
+    /// `scene/sparse/0`; repeat it for several scenes in one dump.
+    #[arg(long, required_unless_present = "poses")]
+    pub colmap: Vec<PathBuf>,
+    /// A plain list of posed images (repeatable): one image a line, `name fx fy cx cy` (or the
+    /// nine entries of K), R (nine) and t (three), world to camera (`x_cam = R X + t`).
     #[arg(long)]
-    pub poses: Option<PathBuf>,
-    /// The folder the reconstruction's image names are relative to.
+    pub poses: Vec<PathBuf>,
+    /// The folder the image names are relative to (one scene only). Default: `images/` beside
+    /// the model's `sparse/` folder (COLMAP's project layout), or the list file's folder.
     #[arg(long)]
-    pub images: PathBuf,
+    pub images: Option<PathBuf>,
     /// The dump to write (`.hdf5`/`.h5`).
     #[arg(long)]
     pub out: PathBuf,
-    /// Scene name recorded for every pair (default: the name of the folder above `sparse/`, or
-    /// of the list file).
+    /// Scene name recorded for every pair (one scene only; default: the name of the folder
+    /// above `sparse/`, or of the list file).
     #[arg(long)]
     pub scene: Option<String>,
     /// Range of the pairs' relative rotation in degrees.
@@ -83,7 +85,7 @@ pub struct DumpArgs {
     /// Least number of 3D points both images must see (where the model has points3D).
     #[arg(long, default_value_t = 50)]
     pub min_covisible: usize,
-    /// Most pairs from the scene (a seeded sample of the pairs that qualify).
+    /// Most pairs per scene (a seeded sample of the pairs that qualify).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub pairs: u64,
     /// Seed of the pair sample.
