@@ -90,6 +90,28 @@ fn resume_is_bit_identical_to_an_uninterrupted_run() {
 }
 
 #[test]
+fn resume_without_a_checkpoint_says_so_and_must_refuses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = tiny(tmp.path(), "fresh", 4, "");
+    let e = exp.to_str().unwrap();
+    // A job chain that demands a checkpoint fails at once, naming the directory, and trains nothing.
+    let text = failed(&launch(&[e, "--resume=must"], tmp.path()));
+    let dir = tmp.path().join("fresh");
+    assert!(
+        text.contains(&format!("{}: --resume=must, but the run directory holds no checkpoint", dir.display())),
+        "{text}"
+    );
+    assert!(!dir.join("checkpoints").exists(), "a refused resume wrote checkpoints");
+    // Plain --resume starts, in one unmistakable line (what restarts before a checkpoint need);
+    // given twice (a launcher restart appends it) the last wins.
+    let text = ok(&launch(&[e, "--resume", "--resume"], tmp.path()));
+    assert!(text.contains("holds no checkpoint, so this starts a NEW run at iteration 0"), "{text}");
+    let text = ok(&launch(&[e, "--resume=must", "--set", "train.iterations=6"], tmp.path()));
+    assert!(!text.contains("NEW run"), "{text}");
+    assert!(ok(&launch(&["info", dir.to_str().unwrap()], tmp.path())).contains("iteration: 6"));
+}
+
+#[test]
 fn corrupted_or_truncated_checkpoints_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let exp = tiny(tmp.path(), "c", 4, "");

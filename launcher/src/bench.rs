@@ -19,6 +19,8 @@ use corrmoe_train::device::{device, to_host};
 use corrmoe_train::step::TrainStep;
 use rand::SeedableRng;
 
+use crate::flags::{positive, unit};
+
 #[derive(Args)]
 pub struct BenchArgs {
     /// Experiment whose model and loss settings to use (default: the paper's configuration;
@@ -29,16 +31,16 @@ pub struct BenchArgs {
     pub set: Vec<String>,
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = positive)]
     pub batch: usize,
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, value_parser = positive)]
     pub n: usize,
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = positive)]
     pub steps: usize,
     #[arg(long, default_value_t = 3)]
     pub warmup: usize,
     /// PMix probability during the timed steps.
-    #[arg(long, default_value_t = 0.35)]
+    #[arg(long, default_value_t = 0.35, value_parser = unit)]
     pub pmix_p: f64,
     /// Time forward, backward and the optimizer separately (a device sync after each).
     #[arg(long)]
@@ -102,8 +104,8 @@ fn timed<S>(
 }
 
 /// cubecl's compilation and autotune logs, read back to count what each step compiled and tuned
-/// (cubecl keeps no such counter). Issue 17: after the warm-up, a step at fixed B and N must do
-/// neither, or its time is compilation and tuning, which no GPU starts fast on.
+/// (cubecl keeps no such counter). After the warm-up, a step at fixed B and N must do neither, or
+/// its time is compilation and tuning, which no GPU starts fast on.
 struct KernelLog {
     compile: PathBuf,
     tune: PathBuf,
@@ -424,7 +426,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             }
             anyhow::bail!(
                 "FAIL: after the warm-up, training steps at fixed B and N compiled {} kernels and \
-                 ran {} autotunes (issue 17: none allowed)",
+                 ran {} autotunes (a warm step must do neither)",
                 compiled.len(),
                 tuned.len()
             );

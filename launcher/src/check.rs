@@ -20,6 +20,7 @@ use corrmoe_train::device::{device, to_host};
 use corrmoe_train::step::{TrainStep, batch_tensors};
 
 use crate::bench::{experiment, synthetic_batch};
+use crate::flags::{positive, positive_real};
 
 #[derive(Args)]
 pub struct CheckArgs {
@@ -31,14 +32,14 @@ pub struct CheckArgs {
     /// The device compared with the CPU.
     #[arg(long, default_value = "cuda")]
     pub device: String,
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = positive)]
     pub batch: usize,
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500, value_parser = positive)]
     pub n: usize,
     /// Largest accepted relative L2 error. f32 rounding leaves about 1e-5 in the outputs and 2e-3
     /// in single gradients (measured on lavapipe); the kernel bugs this found were off by 0.6 and
     /// 10^4.
-    #[arg(long, default_value_t = 1e-2)]
+    #[arg(long, default_value_t = 1e-2, value_parser = positive_real)]
     pub tolerance: f64,
 }
 

@@ -16,6 +16,7 @@ use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
 use corrmoe_train::predict::predict;
 use corrmoe_train::trainer::min_points;
 
+use crate::flags::{non_negative_real, positive, positive_real, unit};
 use crate::{RunArgs, launch, sweep};
 
 /// `--device` is one more override, applied last.
@@ -187,19 +188,19 @@ pub struct SynthArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Number of pairs.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = positive)]
     pub pairs: usize,
     /// Correspondences per pair.
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, value_parser = positive)]
     pub n: usize,
     /// Share of outliers in [0, 1], or a range `LO,HI` that each pair draws its own share from.
-    #[arg(long, value_delimiter = ',', num_args = 1..=2, default_value = "0.55")]
+    #[arg(long, value_delimiter = ',', num_args = 1..=2, default_value = "0.55", value_parser = unit)]
     pub outlier_ratio: Vec<f64>,
     /// Focal length over image width, a range `LO,HI` drawn per camera.
-    #[arg(long, value_delimiter = ',', num_args = 2, default_value = "0.55,1.2")]
+    #[arg(long, value_delimiter = ',', num_args = 2, default_value = "0.55,1.2", value_parser = positive_real)]
     pub focal_ratio: Vec<f64>,
     /// Pixel noise of the inliers (standard deviation, px).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = non_negative_real)]
     pub noise_px: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

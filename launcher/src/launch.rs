@@ -20,7 +20,7 @@ use corrmoe_dist::{
     LaunchFlags, LaunchPlan, Mode, RendezvousConfig, Solo, Transport, WorkerRank, plan_launch,
 };
 use corrmoe_train::run_lock::{OWNER_VAR, RunLock};
-use corrmoe_train::trainer::{TrainOptions, TrainOutcome, train};
+use corrmoe_train::trainer::{Resume, TrainOptions, TrainOutcome, train};
 
 use crate::RunArgs;
 use crate::supervise::{WorkerSpec, supervise};
@@ -129,12 +129,16 @@ pub fn run(
             }
             // A group torchrun restarted continues from the latest checkpoint.
             let restarted = env("TORCHELASTIC_RESTART_COUNT").is_some_and(|n| n.trim() != "0");
-            worker(exp, args.resume || restarted, &plan, plan.workers[0], stop).map(Some)
+            let resume = match args.resume() {
+                Resume::No if restarted => Resume::Latest,
+                r => r,
+            };
+            worker(exp, resume, &plan, plan.workers[0], stop).map(Some)
         }
         Mode::Spawn if plan.world_size == 1 && flags.nproc_per_node.is_none() => {
             let _lock = RunLock::acquire(&exp.run.dir)?;
             let opts = TrainOptions {
-                resume: args.resume,
+                resume: args.resume(),
                 collective: Box::new(Solo),
                 stop,
             };
@@ -186,7 +190,7 @@ pub fn run(
 /// (NCCL on CUDA, even in a world of one; the TCP ring on CPU), then the training loop.
 fn worker(
     exp: &Experiment,
-    resume: bool,
+    resume: Resume,
     plan: &LaunchPlan,
     me: WorkerRank,
     stop: Arc<AtomicBool>,
@@ -221,9 +225,7 @@ fn worker(
 fn worker_args(args: &RunArgs) -> Vec<OsString> {
     let mut out: Vec<OsString> = vec![args.experiment.clone().expect("checked").into()];
     out.extend(args.overrides_as_args());
-    if args.resume {
-        out.push("--resume".into());
-    }
+    out.extend(args.resume_as_arg());
     out
 }
 

@@ -5,6 +5,7 @@ mod bench;
 mod check;
 mod commands;
 mod export;
+mod flags;
 mod images;
 mod launch;
 mod prune;
@@ -42,9 +43,17 @@ pub struct RunArgs {
     /// Device: `cpu`, `cuda` or `cuda:<i>` (overrides `run.device`).
     #[arg(long)]
     pub device: Option<String>,
-    /// Continue the run in `run.dir` from its latest checkpoint.
-    #[arg(long)]
-    pub resume: bool,
+    /// Continue the run in `run.dir` from its latest checkpoint, or start it if there is none
+    /// (and say so); `--resume=must` fails instead, for job chains.
+    #[arg(
+        long,
+        value_enum,
+        num_args = 0..=1,
+        require_equals = true,
+        default_missing_value = "latest",
+        overrides_with = "resume"
+    )]
+    pub resume: Option<ResumeFlag>,
     #[command(flatten)]
     pub launch: launch::LaunchArgs,
     /// Run one member of the file's sweep (how a sweep starts its runs).
@@ -52,7 +61,31 @@ pub struct RunArgs {
     pub member: Option<String>,
 }
 
+/// `--resume`'s values.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResumeFlag {
+    Latest,
+    Must,
+}
+
 impl RunArgs {
+    /// What `--resume` asks of the trainer.
+    pub fn resume(&self) -> corrmoe_train::Resume {
+        match self.resume {
+            None => corrmoe_train::Resume::No,
+            Some(ResumeFlag::Latest) => corrmoe_train::Resume::Latest,
+            Some(ResumeFlag::Must) => corrmoe_train::Resume::Must,
+        }
+    }
+
+    /// `--resume` as given, for the processes this one starts.
+    pub fn resume_as_arg(&self) -> Option<std::ffi::OsString> {
+        self.resume.map(|r| match r {
+            ResumeFlag::Latest => "--resume".into(),
+            ResumeFlag::Must => "--resume=must".into(),
+        })
+    }
+
     /// `--set` and `--device` as given, for the runs this one starts (workers, sweep members).
     pub fn overrides_as_args(&self) -> Vec<std::ffi::OsString> {
         let sets = self.set.iter().flat_map(|s| ["--set".into(), s.into()]);

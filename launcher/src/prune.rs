@@ -58,7 +58,7 @@ pub struct PruneArgs {
     #[arg(long, conflicts_with_all = ["k1", "k2"])]
     pub cameras: Option<PathBuf>,
     /// Most pairs per network pass (pairs with equal N share a pass).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = crate::flags::positive)]
     pub batch: usize,
 }
 
@@ -121,7 +121,6 @@ fn output_format(path: &Path) -> anyhow::Result<Format> {
 
 pub fn run(args: &PruneArgs) -> anyhow::Result<()> {
     let format = output_format(&args.output)?;
-    ensure!(args.batch > 0, "--batch must be at least 1");
     let dev = device(&args.device.parse::<DeviceSpec>()?)?;
     let trained = load_trained(&args.model, args.best, &dev)?;
     let min = min_points(&trained.experiment);

@@ -146,7 +146,7 @@ pub fn run(
         // Under an array task the member runs here, as any run does (ranks from SLURM/torchrun).
         let member_args = RunArgs {
             member: Some(member.name.clone()),
-            resume: has_checkpoint(exp),
+            resume: has_checkpoint(exp).then_some(crate::ResumeFlag::Latest),
             ..args.clone()
         };
         return crate::commands::train(&member_args);

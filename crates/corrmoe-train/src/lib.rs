@@ -22,4 +22,4 @@ pub mod tensorboard;
 pub mod trainer;
 pub mod validator;
 
-pub use trainer::{TrainOptions, TrainOutcome, train};
+pub use trainer::{Resume, TrainOptions, TrainOutcome, train};

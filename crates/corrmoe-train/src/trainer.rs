@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::{Context, bail};
+use anyhow::{Context, bail, ensure};
 use burn::module::Module;
 use burn::prelude::*;
 use burn::store::ModuleRecord;
@@ -69,9 +69,28 @@ impl RngState {
     }
 }
 
+/// Whether a run continues from the latest checkpoint of its run directory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Resume {
+    /// A new run (refused where checkpoints exist: it would mix two runs).
+    No,
+    /// Continue if there is a checkpoint, else start (and say so): restarts before the first
+    /// checkpoint, sweeps and torchrun's restarts rely on it.
+    Latest,
+    /// Continue, and fail if there is no checkpoint: for job chains, where a mistyped `run.dir`
+    /// would otherwise start afresh.
+    Must,
+}
+
+impl Resume {
+    fn wanted(self) -> bool {
+        self != Resume::No
+    }
+}
+
 /// How a worker runs: resume or start, its collective, and the stop request (signals).
 pub struct TrainOptions {
-    pub resume: bool,
+    pub resume: Resume,
     pub collective: Box<dyn Collective>,
     pub stop: Arc<AtomicBool>,
 }
@@ -193,13 +212,27 @@ impl Session {
         let (rank, world) = (opts.collective.rank(), opts.collective.world_size());
         let t = &exp.train;
         let resolved = exp.to_toml();
-        prepare_run_dir(&exp.run.dir, &resolved, exp, opts.resume, rank)?;
+        prepare_run_dir(&exp.run.dir, &resolved, exp, opts.resume.wanted(), rank)?;
         let device = device(&exp.run.device_spec()?)?;
         device.seed(t.seed);
         let resumed_from = opts
             .resume
+            .wanted()
             .then(|| Checkpoints::new(&exp.run.dir, 1).latest())
             .flatten();
+        if opts.resume.wanted() && resumed_from.is_none() {
+            let dir = exp.run.dir.display();
+            ensure!(
+                opts.resume != Resume::Must,
+                "{dir}: --resume=must, but the run directory holds no checkpoint \
+                 (checkpoints/ckpt-*.corrmoe): check run.dir"
+            );
+            if rank == 0 {
+                eprintln!(
+                    "corrmoe: --resume: {dir} holds no checkpoint, so this starts a NEW run at iteration 0"
+                );
+            }
+        }
         let mut model = match (&t.init, &resumed_from) {
             (Some(init), None) => initial_weights(init, exp, &device, rank)?,
             _ => CorrMoe::new(&exp.model, &device.clone().autodiff()),

@@ -23,7 +23,7 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
         "--out {}: give a .hdf5 or .h5 file",
         args.out.display()
     );
-    let sift = args.sift.sift()?;
+    let sift = args.sift.sift();
     let selection = PairSelection {
         rotation_deg: rotation_range(&args.rotation)?,
         min_covisible: args.min_covisible,

@@ -34,7 +34,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
             draw.display()
         );
     }
-    let sift = args.sift.sift()?;
+    let sift = args.sift.sift();
     let given = intrinsics(
         args.k1.as_deref(),
         args.k2.as_deref(),

@@ -18,7 +18,7 @@ pub struct SiftArgs {
     #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u32).range(8..=100_000))]
     pub features: u32,
     /// SIFT's contrast threshold (OpenCV's default is 0.04; the dumps use 1e-5).
-    #[arg(long, default_value_t = 1e-5)]
+    #[arg(long, default_value_t = 1e-5, value_parser = crate::flags::positive_real)]
     pub contrast_threshold: f64,
 }
 
@@ -125,15 +125,10 @@ fn no_vision(command: &str) -> anyhow::Error {
 
 #[cfg(feature = "vision")]
 impl SiftArgs {
-    fn sift(&self) -> anyhow::Result<corrmoe_vision::Sift> {
-        anyhow::ensure!(
-            self.contrast_threshold.is_finite() && self.contrast_threshold > 0.0,
-            "--contrast-threshold {}: give a positive number",
-            self.contrast_threshold
-        );
-        Ok(corrmoe_vision::Sift {
+    fn sift(&self) -> corrmoe_vision::Sift {
+        corrmoe_vision::Sift {
             features: self.features as usize,
             contrast_threshold: self.contrast_threshold,
-        })
+        }
     }
 }
