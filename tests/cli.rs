@@ -112,6 +112,19 @@ fn resume_without_a_checkpoint_says_so_and_must_refuses() {
 }
 
 #[test]
+fn a_missing_training_dump_is_one_line_naming_file_key_and_remedy() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = repo().join("experiments/yfcc.toml");
+    let text = failed(&launch(
+        &[exp.to_str().unwrap(), "--device", "cpu", "--set", "run.dir=\"r\""],
+        tmp.path(),
+    ));
+    let line = "data/yfcc-sift-2000-train.hdf5 (set by data.train): no such file; make one";
+    assert_eq!(text.matches(line).count(), 1, "{text}");
+    assert!(text.contains("corrmoe-launch dump") && !text.contains("H5Fopen"), "{text}");
+}
+
+#[test]
 fn corrupted_or_truncated_checkpoints_are_refused() {
     let tmp = tempfile::tempdir().unwrap();
     let exp = tiny(tmp.path(), "c", 4, "");

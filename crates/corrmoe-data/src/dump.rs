@@ -89,6 +89,9 @@ impl Dump {
     /// Checks the group structure now; per-pair data is checked when read.
     pub fn open(path: impl AsRef<Path>, min_points: usize) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
+        if !path.is_file() {
+            return Err(DataError::NotFound { file: path });
+        }
         let file = hdf5::File::open(&path).map_err(|source| DataError::Open {
             file: path.clone(),
             source,

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 /// Errors of reading, writing, generating and batching two-view data.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
-    #[error("{}: cannot open as an HDF5 dump: {source}", file.display())]
+    #[error("{}: no such file", file.display())]
+    NotFound { file: PathBuf },
+    #[error("{}: cannot open as an HDF5 dump", file.display())]
     Open {
         file: PathBuf,
         #[source]

@@ -121,7 +121,15 @@ pub fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> 
     let min = min_points(exp);
     match exp.data.source {
         DataSource::Dump => match exp.data.dump_path(split)? {
-            Some(path) => Ok(Some(Source::dump(path, min)?)),
+            Some(path) => match Source::dump(path, min) {
+                Err(corrmoe_data::DataError::NotFound { file }) => bail!(
+                    "{} (set by {}): no such file; make one from a COLMAP model or posed images \
+                     with `corrmoe-launch dump`, or train on synthetic pairs (data.source = \"synthetic\")",
+                    file.display(),
+                    split.key()
+                ),
+                source => Ok(Some(source?)),
+            },
             None => Ok(None),
         },
         DataSource::Synthetic => {
