@@ -98,15 +98,27 @@ fn resume_without_a_checkpoint_says_so_and_must_refuses() {
     let text = failed(&launch(&[e, "--resume=must"], tmp.path()));
     let dir = tmp.path().join("fresh");
     assert!(
-        text.contains(&format!("{}: --resume=must, but the run directory holds no checkpoint", dir.display())),
+        text.contains(&format!(
+            "{}: --resume=must, but the run directory holds no checkpoint",
+            dir.display()
+        )),
         "{text}"
     );
-    assert!(!dir.join("checkpoints").exists(), "a refused resume wrote checkpoints");
+    assert!(
+        !dir.join("checkpoints").exists(),
+        "a refused resume wrote checkpoints"
+    );
     // Plain --resume starts, in one unmistakable line (what restarts before a checkpoint need);
     // given twice (a launcher restart appends it) the last wins.
     let text = ok(&launch(&[e, "--resume", "--resume"], tmp.path()));
-    assert!(text.contains("holds no checkpoint, so this starts a NEW run at iteration 0"), "{text}");
-    let text = ok(&launch(&[e, "--resume=must", "--set", "train.iterations=6"], tmp.path()));
+    assert!(
+        text.contains("holds no checkpoint, so this starts a NEW run at iteration 0"),
+        "{text}"
+    );
+    let text = ok(&launch(
+        &[e, "--resume=must", "--set", "train.iterations=6"],
+        tmp.path(),
+    ));
     assert!(!text.contains("NEW run"), "{text}");
     assert!(ok(&launch(&["info", dir.to_str().unwrap()], tmp.path())).contains("iteration: 6"));
 }
@@ -116,12 +128,21 @@ fn a_missing_training_dump_is_one_line_naming_file_key_and_remedy() {
     let tmp = tempfile::tempdir().unwrap();
     let exp = repo().join("experiments/yfcc.toml");
     let text = failed(&launch(
-        &[exp.to_str().unwrap(), "--device", "cpu", "--set", "run.dir=\"r\""],
+        &[
+            exp.to_str().unwrap(),
+            "--device",
+            "cpu",
+            "--set",
+            "run.dir=\"r\"",
+        ],
         tmp.path(),
     ));
     let line = "data/yfcc-sift-2000-train.hdf5 (set by data.train): no such file; make one";
     assert_eq!(text.matches(line).count(), 1, "{text}");
-    assert!(text.contains("corrmoe-launch dump") && !text.contains("H5Fopen"), "{text}");
+    assert!(
+        text.contains("corrmoe-launch dump") && !text.contains("H5Fopen"),
+        "{text}"
+    );
 }
 
 #[test]

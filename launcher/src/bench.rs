@@ -394,10 +394,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             json["train_kernels_compiled"] = kernels.compiled.len().into();
             json["train_autotune_runs"] = kernels.tuned.len().into();
         }
-        corrmoe_train::checkpoint::write_atomic(
-            path,
-            serde_json::to_string_pretty(&json)?.as_bytes(),
-        )?;
+        corrmoe_data::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
     }
     if log.is_some() {
         let Kernels { compiled, tuned } = &kernels;

@@ -3,10 +3,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::ensure;
+use anyhow::{Context, ensure};
 use burn::prelude::*;
 use clap::Args;
-use corrmoe_train::checkpoint::write_atomic;
+use corrmoe_data::write_atomic;
 use corrmoe_train::export::{load_trained, to_f16, to_safetensors};
 use corrmoe_train::inspect::param_digest;
 
@@ -36,7 +36,7 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
     if args.f16 {
         bytes = to_f16(&bytes)?;
     }
-    write_atomic(&args.out, &bytes)?;
+    write_atomic(&args.out, &bytes).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!(
         "wrote {} (from {}, param-digest {}{})",
         args.out.display(),

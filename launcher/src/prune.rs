@@ -11,7 +11,7 @@ use anyhow::{Context, bail, ensure};
 use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::{DeviceSpec, EvalConfig};
-use corrmoe_data::Dump;
+use corrmoe_data::{AtomicFile, Dump};
 use corrmoe_geometry::Pose;
 use corrmoe_model::CorrMoe;
 use corrmoe_train::device::device;
@@ -381,27 +381,12 @@ pub fn inverse(k: &Matrix3<f64>, which: &str) -> anyhow::Result<Matrix3<f64>> {
         .with_context(|| format!("the intrinsics of {which} are singular"))
 }
 
-/// Writes through `write` into a temporary file next to `path`, fsyncs it and renames it over
-/// `path`; on failure the temporary file is removed, so nothing partial is ever left.
+/// Writes `path` through `write` into an [`AtomicFile`]: a failure leaves nothing behind.
 pub fn commit(path: &Path, write: impl FnOnce(&Path) -> anyhow::Result<()>) -> anyhow::Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("{} names no file", path.display()))?;
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp-{}",
-        name.to_string_lossy(),
-        std::process::id()
-    ));
-    let done = write(&tmp).and_then(|()| {
-        fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .and_then(|()| fs::rename(&tmp, path))
-            .context("committing the file")
-    });
-    if done.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    done.with_context(|| format!("writing {}", path.display()))
+    let file = AtomicFile::new(path)?;
+    write(file.tmp())
+        .and_then(|()| Ok(file.commit()?))
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn matrix_json(m: &Matrix3<f64>) -> Value {

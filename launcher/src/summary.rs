@@ -128,8 +128,8 @@ pub fn run(dir: &Path) -> anyhow::Result<()> {
 }
 
 fn write(path: &PathBuf, text: &str) -> anyhow::Result<()> {
-    corrmoe_train::checkpoint::write_atomic(path, text.as_bytes())?;
-    Ok(())
+    corrmoe_data::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn text_table(header: &[String], rows: &[Vec<String>]) -> String {

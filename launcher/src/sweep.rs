@@ -18,7 +18,7 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use corrmoe_config::{DeviceSpec, Experiment, SweepMember};
-use corrmoe_train::checkpoint::{self, Checkpoints};
+use corrmoe_train::checkpoint::Checkpoints;
 use corrmoe_train::run_lock::RunLock;
 use serde::{Deserialize, Serialize};
 
@@ -65,7 +65,9 @@ impl Manifest {
 
     fn write(&self, sweep_dir: &Path) -> anyhow::Result<()> {
         let text = serde_json::to_string_pretty(self).expect("serialisable");
-        checkpoint::write_atomic(&sweep_dir.join(MANIFEST), text.as_bytes())?;
+        let path = sweep_dir.join(MANIFEST);
+        corrmoe_data::write_atomic(&path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
         Ok(())
     }
 }

@@ -3,10 +3,10 @@
 //! datasets `scene_names` / `pair_names` where the dump records them.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use hdf5::types::{VarLenAscii, VarLenUnicode};
 
+use crate::atomic_file::AtomicFile;
 use crate::error::{DataError, Result};
 use crate::pair::{Pair, check_finite, check_min};
 
@@ -341,35 +341,13 @@ pub fn write_dump_with(path: impl AsRef<Path>, pairs: &[Pair], extras: DumpExtra
             )));
         }
     }
-    let tmp = temp_path(path);
-    let result = write_file(&tmp, path, pairs, extras).and_then(|()| {
-        let io = |source| DataError::Io {
-            file: path.to_path_buf(),
-            source,
-        };
-        std::fs::File::open(&tmp)
-            .and_then(|f| f.sync_all())
-            .map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
-    });
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result
-}
-
-fn temp_path(path: &Path) -> PathBuf {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "dump".into());
-    let unique = format!(
-        ".{name}.tmp-{}-{}",
-        std::process::id(),
-        COUNTER.fetch_add(1, Ordering::Relaxed)
-    );
-    path.with_file_name(unique)
+    let io = |source| DataError::Io {
+        file: path.to_path_buf(),
+        source,
+    };
+    let file = AtomicFile::new(path).map_err(io)?;
+    write_file(file.tmp(), path, pairs, extras)?;
+    file.commit().map_err(io)
 }
 
 fn write_file(tmp: &Path, target: &Path, pairs: &[Pair], extras: DumpExtras) -> Result<()> {

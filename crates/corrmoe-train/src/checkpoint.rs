@@ -6,8 +6,7 @@
 //! the target and fsyncs the directory, so a crash at any moment leaves the previous checkpoint
 //! intact; a load verifies the checksum and refuses a truncated or corrupted file by name.
 
-use std::fs::{self, File};
-use std::io::Write;
+use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -92,33 +91,9 @@ fn encode<S: Serialize>(state: &S, sections: &[(&str, &[u8])]) -> Vec<u8> {
     out
 }
 
-/// Write `bytes` to `path` atomically (temporary file, fsync, rename, fsync of the directory).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    fs::create_dir_all(dir).map_err(io(dir))?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let written = (|| {
-        let mut f = File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    })();
-    if let Err(e) = written.and_then(|_| fs::rename(&tmp, path)) {
-        let _ = fs::remove_file(&tmp);
-        return Err(io(path)(e));
-    }
-    if let Ok(d) = File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
-}
-
 /// Save a checkpoint file.
 pub fn save<S: Serialize>(path: &Path, state: &S, sections: &[(&str, &[u8])]) -> Result<()> {
-    write_atomic(path, &encode(state, sections))
+    corrmoe_data::write_atomic(path, &encode(state, sections)).map_err(io(path))
 }
 
 /// Load and verify a checkpoint file.

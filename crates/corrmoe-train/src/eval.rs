@@ -13,9 +13,7 @@
 //! P/R/F (spec §6.4) are properties of `ŷ`, not of the pose, so both blocks carry the same values.
 
 use std::fs;
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::path::Path;
 
 use anyhow::{Context, Result, ensure};
 use corrmoe_config::EvalConfig;
@@ -486,7 +484,7 @@ impl Evaluation {
         let mut text =
             serde_json::to_string_pretty(self).context("serialising the evaluation result")?;
         text.push('\n');
-        write_atomic(path, text.as_bytes())
+        corrmoe_data::write_atomic(path, text.as_bytes())
             .with_context(|| format!("writing the evaluation result to {}", path.display()))
     }
 
@@ -502,43 +500,6 @@ impl Evaluation {
 
 fn or_dash(s: &str) -> &str {
     if s.is_empty() { "-" } else { s }
-}
-
-/// Temp file + fsync + rename (+ directory fsync); the temp file never outlives a failure.
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let file_name = path
-        .file_name()
-        .with_context(|| format!("{} names no file", path.display()))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}-{}",
-        file_name.to_string_lossy(),
-        std::process::id(),
-        COUNTER.fetch_add(1, Ordering::Relaxed)
-    ));
-    let written = (|| -> std::io::Result<()> {
-        let mut f = fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)
-    })();
-    if let Err(e) = written {
-        let _ = fs::remove_file(&tmp);
-        return Err(e).with_context(|| format!("via the temporary file {}", tmp.display()));
-    }
-    // Make the rename itself durable; not all platforms allow opening a directory.
-    if let Ok(d) = fs::File::open(&dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
 }
 
 /// `f64` that is `null` in JSON when not finite (a failed pose), read back as `∞`.

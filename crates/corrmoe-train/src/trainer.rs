@@ -499,6 +499,7 @@ fn prepare_run_dir(
         same_model(&saved, exp, &cfg_path)?;
         return Ok(());
     }
-    checkpoint::write_atomic(&cfg_path, resolved.as_bytes())?;
+    corrmoe_data::write_atomic(&cfg_path, resolved.as_bytes())
+        .with_context(|| format!("writing {}", cfg_path.display()))?;
     Ok(())
 }
