@@ -557,7 +557,7 @@ fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
     let true_kept = mask
         .iter()
         .zip(&truth.ys)
-        .filter(|(m, y)| **m && **y < corrmoe_data::INLIER_THRESHOLD)
+        .filter(|(m, y)| **m && f64::from(**y) < corrmoe_geometry::INLIER_THRESHOLD)
         .count();
     assert!(
         true_kept as f64 > 0.8 * inliers as f64,

@@ -8,13 +8,13 @@ use clap::Args;
 use corrmoe_config::{DeviceSpec, Experiment};
 use corrmoe_data::{EvalPairs, Source, SyntheticParams, synthetic, write_dump};
 use corrmoe_model::CorrMoe;
+use corrmoe_model::min_points;
 use corrmoe_train::checkpoint;
 use corrmoe_train::device::device;
 use corrmoe_train::eval;
 use corrmoe_train::export::load_trained;
 use corrmoe_train::inspect::{load_checkpoint_model, param_digest};
 use corrmoe_train::predict::predict;
-use corrmoe_train::trainer::min_points;
 
 use crate::flags::{non_negative_real, positive, positive_real, unit};
 use crate::{RunArgs, launch, sweep};
@@ -160,7 +160,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             let trained = load_trained(model_path, args.best, &dev)?;
             let exp = &trained.experiment;
             let model = trained.model.valid();
-            let pairs = EvalPairs::new(Source::dump(&args.data, min_points(exp))?, 2)?;
+            let pairs = EvalPairs::new(Source::dump(&args.data, min_points(&exp.model))?, 2)?;
             let label = match trained.iteration {
                 Some(it) => format!("corrmoe@{it}"),
                 None => format!("corrmoe:{}", trained.file.display()),

@@ -20,6 +20,7 @@ pub use load::{ENV_PREFIX, Loader};
 pub use schema::{
     DataConfig, DataSource, Dispatch, DistConfig, EvalConfig, Experiment, Gate, ModelConfig,
     OutlierRatio, PmixConfig, RunConfig, SelectMetric, SweepConfig, SyntheticConfig, TrainConfig,
+    kept,
 };
 pub use sweep::SweepMember;
 pub use validate::Split;

@@ -211,6 +211,12 @@ pub struct ModelConfig {
     pub pmix: PmixConfig,
 }
 
+/// Points kept by one pruning step of `n` points at `prune_ratio` (`floor(n * ratio)`, as the
+/// peers).
+pub fn kept(n: usize, prune_ratio: f64) -> usize {
+    (n as f64 * prune_ratio) as usize
+}
+
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
@@ -370,12 +376,14 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
+        // The robust estimator's own defaults (OpenCV's findEssentialMat as CLNet calls it).
+        let ransac = corrmoe_geometry::RansacParams::default();
         EvalConfig {
             pose_threshold: 3e-5,
             inlier_threshold: corrmoe_geometry::INLIER_THRESHOLD,
-            ransac_threshold: 1e-3,
-            ransac_confidence: 0.99999,
-            ransac_max_iters: 10_000,
+            ransac_threshold: ransac.threshold,
+            ransac_confidence: ransac.confidence,
+            ransac_max_iters: ransac.max_iterations,
         }
     }
 }

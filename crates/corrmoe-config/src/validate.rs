@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use crate::error::{ConfigError, IN_MEMORY};
-use crate::schema::{DataConfig, DataSource, Experiment};
+use crate::schema::{DataConfig, DataSource, Experiment, kept};
 
 /// A failed check: the dotted key, its value as written, and why it is wrong.
 pub(crate) struct Problem {
@@ -169,8 +169,8 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
             "needs exactly 2 entries, one per pruning stage",
         )?;
     }
-    let n1 = (d.n as f64 * m.prune_ratio).floor() as usize;
-    let n2 = (n1 as f64 * m.prune_ratio).floor() as usize;
+    let n1 = kept(d.n, m.prune_ratio);
+    let n2 = kept(n1, m.prune_ratio);
     if m.k.iter().any(|&k| k < 3 || k % 3 != 0) {
         fail(
             "model.k",

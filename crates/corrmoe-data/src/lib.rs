@@ -18,6 +18,6 @@ pub use atomic_file::{AtomicFile, write_atomic};
 pub use dump::{Dump, DumpExtras, SideInfo, write_dump, write_dump_with};
 pub use error::{DataError, Result};
 pub use loader::{Batch, EvalItem, EvalPairs, Loader, LoaderConfig, LoaderState, VIRTUAL_POINTS};
-pub use pair::{INLIER_THRESHOLD, Pair};
+pub use pair::Pair;
 pub use source::{MEMORY_LABEL, Source};
 pub use synthetic::{Generated, SyntheticParams};

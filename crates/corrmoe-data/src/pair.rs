@@ -6,9 +6,6 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::error::{DataError, Result};
 
-/// `ys` below this is an inlier (OANet/CLNet `obj_geod_th`).
-pub const INLIER_THRESHOLD: f32 = corrmoe_geometry::INLIER_THRESHOLD as f32;
-
 /// One image pair: putative correspondences in normalised coordinates and the GT pose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pair {
@@ -42,7 +39,12 @@ impl Pair {
         if self.ys.is_empty() {
             return 0.0;
         }
-        let inliers = self.ys.iter().filter(|&&y| y < INLIER_THRESHOLD).count();
+        let threshold = corrmoe_geometry::INLIER_THRESHOLD;
+        let inliers = self
+            .ys
+            .iter()
+            .filter(|&&y| f64::from(y) < threshold)
+            .count();
         inliers as f64 / self.ys.len() as f64
     }
 

@@ -1,8 +1,7 @@
 mod common;
 
-use corrmoe_data::{
-    DataError, Dump, INLIER_THRESHOLD, Pair, SyntheticParams, synthetic, write_dump,
-};
+use corrmoe_data::{DataError, Dump, Pair, SyntheticParams, synthetic, write_dump};
+use corrmoe_geometry::INLIER_THRESHOLD;
 
 #[test]
 fn fixture_loads_with_shapes_and_labels() {
@@ -42,7 +41,10 @@ fn fixture_loads_with_shapes_and_labels() {
             );
             agree += usize::from((d < 1e-4) == (y < 1e-4));
         }
-        inliers += p.ys.iter().filter(|&&y| y < INLIER_THRESHOLD).count();
+        inliers +=
+            p.ys.iter()
+                .filter(|&&y| f64::from(y) < INLIER_THRESHOLD)
+                .count();
         total += n;
     }
     let ratio = inliers as f64 / total as f64;
@@ -100,9 +102,14 @@ fn written_dump_reads_back_identically() {
 #[test]
 fn write_failure_names_the_file_and_leaves_nothing() {
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("missing-dir").join("out.hdf5");
+    // A folder that cannot be made (a file is in the way); a missing one is created.
+    std::fs::write(dir.path().join("file"), "").unwrap();
+    let path = dir.path().join("file").join("out.hdf5");
     let err = write_dump(&path, &sample_pairs()).unwrap_err();
     assert!(err.to_string().contains("out.hdf5"), "{err}");
+    let made = dir.path().join("new-dir").join("out.hdf5");
+    write_dump(&made, &sample_pairs()).unwrap();
+    assert!(made.is_file());
 
     let mut bad = sample_pairs();
     bad[2].ys.pop();

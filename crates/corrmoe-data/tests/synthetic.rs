@@ -1,5 +1,6 @@
+use corrmoe_data::SyntheticParams;
 use corrmoe_data::synthetic::{self, generate, generate_pair};
-use corrmoe_data::{INLIER_THRESHOLD, SyntheticParams};
+use corrmoe_geometry::INLIER_THRESHOLD;
 
 fn params(seed: u64) -> SyntheticParams {
     SyntheticParams {
@@ -56,10 +57,16 @@ fn labels_match_planted_truth_and_geometry() {
             if o { out.push(y) } else { inl.push(y) }
         }
     }
-    let inlier_hit =
-        inl.iter().filter(|&&y| y < INLIER_THRESHOLD).count() as f64 / inl.len() as f64;
-    let outlier_hit =
-        out.iter().filter(|&&y| y >= INLIER_THRESHOLD).count() as f64 / out.len() as f64;
+    let inlier_hit = inl
+        .iter()
+        .filter(|&&y| f64::from(y) < INLIER_THRESHOLD)
+        .count() as f64
+        / inl.len() as f64;
+    let outlier_hit = out
+        .iter()
+        .filter(|&&y| f64::from(y) >= INLIER_THRESHOLD)
+        .count() as f64
+        / out.len() as f64;
     let (inl_med, out_med) = (quantile(inl.clone(), 0.5), quantile(out.clone(), 0.5));
     println!(
         "planted inliers: {inlier_hit:.4} below 1e-4, median ys {inl_med:.2e}; \

@@ -22,7 +22,7 @@ pub mod pmix;
 pub mod stage;
 
 pub use eight_point::{episym, weighted_eight_point};
-pub use network::{CorrMoe, Output};
+pub use network::{CorrMoe, Output, min_points};
 pub use pmix::{PmixNoise, PmixSampler};
 
 pub use corrmoe_config::{Gate, ModelConfig};

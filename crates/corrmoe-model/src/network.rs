@@ -36,6 +36,15 @@ pub struct Output {
     pub routing: Vec<Tensor<3, Int>>,
 }
 
+/// Smallest per-pair match count the network of `cfg` can process: `k` neighbours in each stage
+/// and eight points for the solver after both prunings.
+pub fn min_points(cfg: &ModelConfig) -> usize {
+    let kept = |n| corrmoe_config::kept(n, cfg.prune_ratio);
+    (1..)
+        .find(|&n| n >= cfg.k[0] && kept(n) >= cfg.k[1] && kept(kept(n)) >= 8)
+        .expect("some n works")
+}
+
 /// Whether a module path's leaf names a batch-norm running statistic (state, not a parameter).
 pub fn is_running_stat(leaf: &str) -> bool {
     leaf == "running_mean" || leaf == "running_var"
@@ -140,7 +149,7 @@ impl CorrMoe {
 
     /// Points kept by one pruning step of `n` points (`floor(n * ratio)`, as the peers).
     pub fn kept(&self, n: usize) -> usize {
-        (n as f64 * self.prune_ratio) as usize
+        corrmoe_config::kept(n, self.prune_ratio)
     }
 
     /// `xs: [B, N, 4]` normalised correspondences; `ys: [B, N]` their GT epipolar distances (for

@@ -243,8 +243,7 @@ impl Checkpointer {
     }
 
     pub fn save_if_due(&mut self, s: &mut Session, stop: bool) -> anyhow::Result<()> {
-        let it = s.state.iteration;
-        if it != s.stop_at && it % self.every != 0 && !stop {
+        if !s.due(self.every) && !stop {
             return Ok(());
         }
         s.snapshot();
@@ -252,7 +251,7 @@ impl Checkpointer {
         if s.rank == 0 {
             let sections = s.sections()?;
             let refs: Vec<(&str, &[u8])> = sections.iter().map(|(n, b)| (*n, &b[..])).collect();
-            self.last = Some(self.checkpoints.save(it, &s.state, &refs)?);
+            self.last = Some(self.checkpoints.save(s.state.iteration, &s.state, &refs)?);
         }
         s.collective.barrier()?;
         Ok(())

@@ -69,7 +69,7 @@ impl StepLogger {
                 r.loss, r.grad_sq, s.state.skipped_steps
             ));
         }
-        let due = it % self.every == 0 || it == s.stop_at;
+        let due = s.due(self.every);
         let busy = s.collective.busy();
         let step = Step {
             iteration: it,

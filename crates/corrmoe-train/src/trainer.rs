@@ -15,7 +15,7 @@ use burn::tensor::Bytes;
 use corrmoe_config::{DataSource, Experiment, Split, model_diff};
 use corrmoe_data::{Loader, LoaderConfig, LoaderState, Source, SyntheticParams, synthetic};
 use corrmoe_dist::Collective;
-use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler};
+use corrmoe_model::{CorrMoe, PmixNoise, PmixSampler, min_points};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -106,19 +106,9 @@ pub struct TrainOutcome {
     pub last_checkpoint: Option<PathBuf>,
 }
 
-/// Smallest per-pair match count the network can process (k neighbours in each stage, eight
-/// points for the solver).
-pub fn min_points(exp: &Experiment) -> usize {
-    let m = &exp.model;
-    let kept = |n: usize| (n as f64 * m.prune_ratio) as usize;
-    (1..)
-        .find(|&n| n >= m.k[0] && kept(n) >= m.k[1] && kept(kept(n)) >= 8)
-        .expect("some n works")
-}
-
 /// The data a split of this experiment reads.
 pub fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> {
-    let min = min_points(exp);
+    let min = min_points(&exp.model);
     match exp.data.source {
         DataSource::Dump => match exp.data.dump_path(split)? {
             Some(path) => match Source::dump(path, min) {
@@ -334,6 +324,13 @@ impl Session {
             stop_at: t.stop_after.map_or(t.iterations, |s| s.min(t.iterations)),
             resumed_from,
         })
+    }
+
+    /// Whether something done every `every` iterations is due now: at its multiples and at the
+    /// last iteration of the run (the logger, checkpointer and validator each ask).
+    pub fn due(&self, every: u64) -> bool {
+        let it = self.state.iteration;
+        it % every == 0 || it == self.stop_at
     }
 
     /// One training step on the next batch, under the schedules of this iteration.

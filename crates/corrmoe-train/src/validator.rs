@@ -43,7 +43,7 @@ impl Validator {
         logger: &mut StepLogger,
     ) -> anyhow::Result<Option<f64>> {
         let it = s.state.iteration;
-        if it % self.every != 0 && it != s.stop_at {
+        if !s.due(self.every) {
             return Ok(None);
         }
         let mut metric = None;

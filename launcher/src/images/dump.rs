@@ -126,7 +126,7 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
         .iter()
         .map(|p| {
             p.ys.iter()
-                .filter(|&&y| y < corrmoe_data::INLIER_THRESHOLD)
+                .filter(|&&y| f64::from(y) < corrmoe_geometry::INLIER_THRESHOLD)
                 .count()
         })
         .sum();

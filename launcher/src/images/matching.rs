@@ -8,9 +8,9 @@ use anyhow::ensure;
 use burn::prelude::*;
 use corrmoe_config::DeviceSpec;
 use corrmoe_geometry::Pose;
+use corrmoe_model::min_points;
 use corrmoe_train::device::device;
 use corrmoe_train::export::load_trained;
-use corrmoe_train::trainer::min_points;
 use corrmoe_vision::{MatchPicture, draw_matches, nearest_neighbours};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::json;
@@ -42,7 +42,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     )?;
     let dev = device(&args.device.parse::<DeviceSpec>()?)?;
     let trained = load_trained(&args.model, args.best, &dev)?;
-    let min = min_points(&trained.experiment);
+    let min = min_points(&trained.experiment.model);
 
     let f1 = sift.detect(&args.image1)?;
     let f2 = sift.detect(&args.image2)?;
