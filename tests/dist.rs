@@ -181,3 +181,61 @@ fn a_rank_that_never_joins_is_named_in_a_timeout_error() {
         start.elapsed()
     );
 }
+
+/// `lr`, `p_mix` and `epoch` of each logged iteration after `from`, as the log lines print them.
+fn schedule_after(text: &str, from: u64) -> Vec<(u64, String)> {
+    text.lines()
+        .filter_map(|l| {
+            let rest = &l[l.find("iter ")? + 5..];
+            let (it, rest) = rest.trim_start().split_once('/')?;
+            let it: u64 = it.parse().ok()?;
+            let lr = &rest[rest.find("| lr ")?..];
+            let end = lr
+                .find(" | epoch ")
+                .map(|e| e + 9 + lr[e + 9..].find(' ').unwrap_or(0))?;
+            (it > from).then(|| (it, lr[..end].to_string()))
+        })
+        .collect()
+}
+
+#[test]
+fn a_run_of_two_workers_resumes_on_one_or_three_with_the_same_schedules() {
+    let tmp = tempfile::tempdir().unwrap();
+    let straight = tiny(tmp.path(), "straight", 10, "");
+    let text = ok(&launch(
+        &[straight.to_str().unwrap(), "--nproc-per-node", "2"],
+        tmp.path(),
+    ));
+    let want = schedule_after(&text, 5);
+    assert_eq!(want.len(), 3, "iterations 6, 8, 10 are logged:\n{text}");
+    for workers in ["1", "3"] {
+        let name = format!("on{workers}");
+        let exp = tiny(tmp.path(), &name, 10, "stop_after = 5");
+        let e = exp.to_str().unwrap();
+        ok(&launch(&[e, "--nproc-per-node", "2"], tmp.path()));
+        let text = ok(&launch(
+            &[
+                e,
+                "--nproc-per-node",
+                workers,
+                "--resume=must",
+                "--set",
+                "train.stop_after=10",
+            ],
+            tmp.path(),
+        ));
+        assert!(
+            text.contains(&format!(
+                "was written by 2 workers and continues with {workers}"
+            )),
+            "{text}"
+        );
+        assert!(text.contains("not bit-identically"), "{text}");
+        assert_eq!(schedule_after(&text, 5), want, "{text}");
+        let info = ok(&launch(
+            &["info", tmp.path().join(&name).to_str().unwrap()],
+            tmp.path(),
+        ));
+        assert!(info.contains("iteration: 10"), "{info}");
+    }
+}

@@ -106,6 +106,17 @@ pub struct TrainOutcome {
     pub last_checkpoint: Option<PathBuf>,
 }
 
+/// One random stream per rank (PMix draws), from `seed`.
+fn rank_streams(seed: u64, world: usize) -> Vec<RngState> {
+    (0..world)
+        .map(|r| {
+            RngState::of(&ChaCha8Rng::seed_from_u64(
+                seed ^ (0x9e37_79b9 * (r as u64 + 1)),
+            ))
+        })
+        .collect()
+}
+
 /// The data a split of this experiment reads.
 pub fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> {
     let min = min_points(&exp.model);
@@ -241,13 +252,7 @@ impl Session {
         let mut state = TrainerState {
             iteration: 0,
             loader: LoaderState::default(),
-            rng: (0..world)
-                .map(|r| {
-                    RngState::of(&ChaCha8Rng::seed_from_u64(
-                        t.seed ^ (0x9e37_79b9 * (r as u64 + 1)),
-                    ))
-                })
-                .collect(),
+            rng: rank_streams(t.seed, world),
             skipped_steps: 0,
             best: None,
             config: resolved,
@@ -272,11 +277,20 @@ impl Session {
             });
             state = ck.state;
             if state.rng.len() != world {
-                bail!(
-                    "{}: written by {} workers, resumed with {world}",
-                    path.display(),
-                    state.rng.len()
-                );
+                // The loader's position, Adam and the schedules are those of the global batch;
+                // only the per-rank streams (PMix draws) belong to the old split: new ones, keyed
+                // by the iteration, so that this continuation is itself reproducible.
+                if rank == 0 {
+                    eprintln!(
+                        "corrmoe: {} was written by {} workers and continues with {world}: the global \
+                         batch ({}) and so the schedules continue exactly, but not bit-identically \
+                         (the batch is split and PMix drawn differently)",
+                        path.display(),
+                        state.rng.len(),
+                        t.batch_size
+                    );
+                }
+                state.rng = rank_streams(t.seed ^ state.iteration.rotate_left(32), world);
             }
         }
         // After the model is loaded: the step's bucket layout names the model's parameters.
