@@ -28,4 +28,4 @@ done
 # Training scenes (400 pairs each), and the held-out scene that chooses checkpoints (100 pairs).
 "$CORRMOE" dump --poses data-src/fox/poses.txt --poses data-src/rooftop/poses.txt \
   --colmap data-src/coke/sparse/0 --pairs 400 --out data/real-train.hdf5
-"$CORRMOE" dump --colmap data-src/bird/sparse/0 --pairs 100 --seed 1 --out data/real-val.hdf5
+"$CORRMOE" dump --colmap data-src/bird/sparse/0 --pairs 100 --seed 1 --rotation 5,30 --out data/real-val.hdf5
