@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum ConfigError {
-    #[error("{}: cannot read the experiment file: {source}", file.display())]
+    #[error("{}: cannot read the experiment file", file.display())]
     Read {
         file: PathBuf,
         #[source]

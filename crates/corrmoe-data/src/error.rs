@@ -53,7 +53,7 @@ pub enum DataError {
         n: usize,
         min: usize,
     },
-    #[error("{}: pair {pair}: reading `{group}/{pair}` failed: {source}", file.display())]
+    #[error("{}: pair {pair}: reading `{group}/{pair}` failed", file.display())]
     Read {
         file: PathBuf,
         pair: usize,
@@ -79,14 +79,14 @@ pub enum DataError {
         pair: usize,
         reason: String,
     },
-    #[error("{}: writing {what} failed: {source}", file.display())]
+    #[error("{}: writing {what} failed", file.display())]
     Write {
         file: PathBuf,
         what: String,
         #[source]
         source: hdf5::Error,
     },
-    #[error("{}: {source}", file.display())]
+    #[error("{}", file.display())]
     Io {
         file: PathBuf,
         #[source]

@@ -23,7 +23,7 @@ pub enum DistError {
         reason: String,
     },
     /// Rank 0 could not host the store.
-    #[error("rendezvous at {addr}: rank 0 could not listen: {source}")]
+    #[error("rendezvous at {addr}: rank 0 could not listen")]
     Bind {
         addr: String,
         #[source]
@@ -76,7 +76,7 @@ pub enum DistError {
         op: &'static str,
     },
     /// Any other socket error with a peer.
-    #[error("rank {rank}: {op}: connection with rank {peer}: {source}")]
+    #[error("rank {rank}: {op}: connection with rank {peer}")]
     PeerIo {
         rank: usize,
         peer: usize,

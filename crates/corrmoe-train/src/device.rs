@@ -51,7 +51,7 @@ fn announce_first_steps(spec: &DeviceSpec) {
         } else {
             "compile this GPU's kernels (a build without the `autotune` feature)"
         };
-        eprintln!(
+        tracing::info!(
             "corrmoe: {spec}: the first steps {what} (README: Building with CUDA); later runs on \
              this machine read the cache"
         );

@@ -237,7 +237,7 @@ impl Session {
                  (checkpoints/ckpt-*.corrmoe): check run.dir"
             );
             if rank == 0 {
-                eprintln!(
+                tracing::info!(
                     "corrmoe: --resume: {dir} holds no checkpoint, so this starts a NEW run at iteration 0"
                 );
             }
@@ -281,7 +281,7 @@ impl Session {
                 // only the per-rank streams (PMix draws) belong to the old split: new ones, keyed
                 // by the iteration, so that this continuation is itself reproducible.
                 if rank == 0 {
-                    eprintln!(
+                    tracing::info!(
                         "corrmoe: {} was written by {} workers and continues with {world}: the global \
                          batch ({}) and so the schedules continue exactly, but not bit-identically \
                          (the batch is split and PMix drawn differently)",
@@ -314,7 +314,7 @@ impl Session {
         let loader = Loader::new(train_source, loader_cfg, state.loader)?;
         let schedule = PmixSchedule::new(&exp.model, t, train_pairs);
         if rank == 0 {
-            eprintln!(
+            tracing::info!(
                 "corrmoe: {} parameters, {train_pairs} training pairs, {} batches per epoch, PMix over {} epochs; run directory {}",
                 model.parameter_count(),
                 loader.batches_per_epoch(),
@@ -462,7 +462,7 @@ fn initial_weights(
         let iteration = trained
             .iteration
             .map_or(String::new(), |i| format!(", iteration {i}"));
-        eprintln!(
+        tracing::info!(
             "corrmoe: weights from {}{iteration} (param digest {})",
             trained.file.display(),
             param_digest(&model)

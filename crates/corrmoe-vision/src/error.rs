@@ -12,7 +12,7 @@ pub enum VisionError {
     Unreadable { file: PathBuf },
     #[error("{}: SIFT found no features in this image", file.display())]
     NoFeatures { file: PathBuf },
-    #[error("{what}: {source}")]
+    #[error("{what}")]
     OpenCv {
         what: String,
         #[source]
