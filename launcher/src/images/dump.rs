@@ -40,57 +40,10 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
     let mut side = Vec::new();
     let mut described = Vec::new();
     for source in sources {
-        let rec = Reconstruction::read(source)?;
-        let images = args.images.clone().unwrap_or_else(|| image_folder(source));
-        ensure!(
-            images.is_dir(),
-            "{}: no such folder (give the images with --images)",
-            images.display()
-        );
-        let scene = args.scene.clone().unwrap_or_else(|| scene_name(source));
-        let chosen = rec.select_pairs(&selection);
-        ensure!(
-            !chosen.is_empty(),
-            "{}: no pair of its {} images qualifies (relative rotation in {:?} degrees{}); widen --rotation{}",
-            source.display(),
-            rec.views.len(),
-            selection.rotation_deg,
-            if rec.has_points {
-                format!(", at least {} co-visible points", selection.min_covisible)
-            } else {
-                String::new()
-            },
-            if rec.has_points {
-                " or lower --min-covisible"
-            } else {
-                ""
-            }
-        );
-        eprintln!(
-            "{}: scene {scene}, {} images, {} pairs chosen{}",
-            rec.source,
-            rec.views.len(),
-            chosen.len(),
-            if rec.has_points {
-                ""
-            } else {
-                " (no 3D points: co-visibility not used)"
-            }
-        );
-        let progress = bar(chosen.len() as u64, &scene);
-        let mut cache = Views::new(&rec, &images, sift);
-        for &(i, j) in &chosen {
-            let (pair, info) = make_pair(&mut cache, &rec, i, j, &scene)?;
-            pairs.push(pair);
-            side.push(info);
-            progress.inc(1);
-        }
-        progress.finish_and_clear();
-        described.push(format!(
-            "{scene}: {} (images {})",
-            rec.source,
-            images.display()
-        ));
+        let scene = dump_scene(source, args, sift, &selection)?;
+        pairs.extend(scene.pairs);
+        side.extend(scene.side);
+        described.push(scene.described);
     }
 
     let attributes = [
@@ -139,6 +92,74 @@ pub fn run(args: &DumpArgs) -> anyhow::Result<()> {
         100.0 * inliers as f64 / total.max(1) as f64
     );
     Ok(())
+}
+
+/// One scene's pairs, and what was read to make them.
+struct Scene {
+    pairs: Vec<Pair>,
+    side: Vec<SideInfo>,
+    described: String,
+}
+
+fn dump_scene(
+    source: &Path,
+    args: &DumpArgs,
+    sift: Sift,
+    selection: &PairSelection,
+) -> anyhow::Result<Scene> {
+    let rec = Reconstruction::read(source)?;
+    let images = args.images.clone().unwrap_or_else(|| image_folder(source));
+    ensure!(
+        images.is_dir(),
+        "{}: no such folder (give the images with --images)",
+        images.display()
+    );
+    let name = args.scene.clone().unwrap_or_else(|| scene_name(source));
+    let chosen = rec.select_pairs(selection);
+    let covisible = if rec.has_points {
+        format!(", at least {} co-visible points", selection.min_covisible)
+    } else {
+        String::new()
+    };
+    ensure!(
+        !chosen.is_empty(),
+        "{}: no pair of its {} images qualifies (relative rotation in {:?} degrees{covisible}); \
+         widen --rotation{}",
+        source.display(),
+        rec.views.len(),
+        selection.rotation_deg,
+        if rec.has_points {
+            " or lower --min-covisible"
+        } else {
+            ""
+        }
+    );
+    eprintln!(
+        "{}: scene {name}, {} images, {} pairs chosen{}",
+        rec.source,
+        rec.views.len(),
+        chosen.len(),
+        if rec.has_points {
+            ""
+        } else {
+            " (no 3D points: co-visibility not used)"
+        }
+    );
+    let progress = bar(chosen.len() as u64, &name);
+    let mut cache = Views::new(&rec, &images, sift);
+    let mut scene = Scene {
+        pairs: Vec::with_capacity(chosen.len()),
+        side: Vec::with_capacity(chosen.len()),
+        described: format!("{name}: {} (images {})", rec.source, images.display()),
+    };
+    for &(i, j) in &chosen {
+        let (pair, info) = make_pair(&mut cache, &rec, i, j, &name)?;
+        scene.pairs.push(pair);
+        scene.side.push(info);
+        progress.inc(1);
+    }
+    progress.finish_and_clear();
+    Ok(scene)
 }
 
 /// One pair in the dump layout: image 1's keypoints, each with its nearest neighbour in image 2.
