@@ -471,48 +471,84 @@ fn a_pair_too_small_is_an_error_naming_it_or_skipped() {
     assert!(!tmp.path().join("few.json").exists());
 }
 
-/// The model shipped in `models/` (its card: `models/README.md`).
-const SHIPPED: &str = "models/corrmoe-compact-synthetic.safetensors";
+/// A model shipped in `models/` (card: `models/README.md`) and its recorded `inliers` and
+/// `e_hat` on the example pair, with the network's current code (a change that is exact in
+/// arithmetic but rounds differently moves E-hat by more than the test allows: re-record it
+/// then, and say so).
+struct Shipped {
+    file: &'static str,
+    inliers: u64,
+    e_hat: [f64; 9],
+}
+
+const SHIPPED_MODELS: [Shipped; 2] = [
+    Shipped {
+        file: "models/corrmoe-compact-synthetic.safetensors",
+        inliers: 1118,
+        e_hat: [
+            0.020798666402697563,
+            -0.4382596015930176,
+            0.5069337487220764,
+            0.5394421219825745,
+            0.00032540076063014567,
+            0.030144397169351578,
+            -0.5072522163391113,
+            -0.03609488531947136,
+            -0.00026090245228260756,
+        ],
+    },
+    Shipped {
+        file: "models/corrmoe-compact-real.safetensors",
+        inliers: 988,
+        e_hat: [
+            -0.012865645810961723,
+            0.6857864260673523,
+            -0.0017402924131602049,
+            -0.7275235056877136,
+            0.008703812956809998,
+            -0.009099483489990234,
+            0.0031869392842054367,
+            0.008331049233675003,
+            -7.999828085303307e-05,
+        ],
+    },
+];
+/// The synthetic model, which the fine-tuning tests start from.
+const SHIPPED: &str = SHIPPED_MODELS[0].file;
 /// Pair 0 of the real fixture as a user's text file of pixel matches, and its cameras.
 const EXAMPLE: &str = "models/example/templeR0001-templeR0029.txt";
 const TEMPLE_K: &str = "1520.4,1525.9,302.32,246.87";
-/// `inliers` and `e_hat` of the shipped model on the example pair, recorded with the network's
-/// current code (a change that is exact in arithmetic but rounds differently moves E-hat by more
-/// than this test allows: re-record it then, and say so).
-const SHIPPED_INLIERS: u64 = 1118;
-const SHIPPED_E_HAT: [f64; 9] = [
-    0.020798666402697563,
-    -0.4382596015930176,
-    0.5069337487220764,
-    0.5394421219825745,
-    0.00032540076063014567,
-    0.030144397169351578,
-    -0.5072522163391113,
-    -0.03609488531947136,
-    -0.00026090245228260756,
-];
 
 #[test]
-fn the_shipped_model_is_the_file_its_card_names() {
+fn the_shipped_models_are_the_files_their_card_names() {
     use sha2::Digest;
-    let bytes = std::fs::read(repo().join(SHIPPED)).unwrap();
-    let digest: String = sha2::Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect();
     let card = std::fs::read_to_string(repo().join("models/README.md")).unwrap();
-    assert!(
-        card.contains(&format!("sha256 `{digest}`")),
-        "models/README.md does not name {SHIPPED}'s sha256 {digest}"
-    );
-    assert!(bytes.len() <= 16 << 20, "{} bytes", bytes.len());
+    for shipped in &SHIPPED_MODELS {
+        let bytes = std::fs::read(repo().join(shipped.file)).unwrap();
+        let digest: String = sha2::Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert!(
+            card.contains(&format!("sha256 `{digest}`")),
+            "models/README.md does not name {}'s sha256 {digest}",
+            shipped.file
+        );
+        assert!(bytes.len() <= 16 << 20, "{} bytes", bytes.len());
+    }
 }
 
 #[test]
-fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
+fn the_shipped_models_prune_the_example_pair_of_real_photographs() {
+    for shipped in &SHIPPED_MODELS {
+        prunes_the_example_pair(shipped);
+    }
+}
+
+fn prunes_the_example_pair(shipped: &Shipped) {
     // What the model card's command does on a fresh clone: a text file of pixel matches.
     let tmp = tempfile::tempdir().unwrap();
-    let (model, example) = (repo().join(SHIPPED), repo().join(EXAMPLE));
+    let (model, example) = (repo().join(shipped.file), repo().join(EXAMPLE));
     let text = prune(
         &[
             model.to_str().unwrap(),
@@ -539,19 +575,20 @@ fn the_shipped_model_prunes_the_example_pair_of_real_photographs() {
     // shows here): the inlier count and E-hat up to sign.
     let inliers = pair["inliers"].as_u64().unwrap();
     assert!(
-        inliers.abs_diff(SHIPPED_INLIERS) <= 2,
-        "{inliers} inliers\n{text}"
+        inliers.abs_diff(shipped.inliers) <= 2,
+        "{}: {inliers} inliers\n{text}",
+        shipped.file
     );
     let e = matrix(&pair["e_hat"]);
     let cos: f64 = e
         .iter()
-        .zip(SHIPPED_E_HAT)
+        .zip(shipped.e_hat)
         .map(|(a, b)| a * b)
         .sum::<f64>()
         .abs()
         / (e.iter().map(|a| a * a).sum::<f64>().sqrt()
-            * SHIPPED_E_HAT.iter().map(|a| a * a).sum::<f64>().sqrt());
-    assert!(cos > 1.0 - 1e-6, "E-hat moved: {e:?}");
+            * shipped.e_hat.iter().map(|a| a * a).sum::<f64>().sqrt());
+    assert!(cos > 1.0 - 1e-6, "{}: E-hat moved: {e:?}", shipped.file);
     // And it is right: the mask keeps mostly true matches, the RANSAC pose is close.
     let mask = bools(&pair["mask"]);
     let true_kept = mask
