@@ -149,6 +149,27 @@ struct Worker {
 
 /// One launch of the whole group, to its end.
 fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> Result<Outcome> {
+    let (mut workers, relays) = spawn_group(spec, plan, restart, log)?;
+    let outcome = match watch(&mut workers, &spec.stop, log)? {
+        Watched::Ended(last) => Outcome::Finished(last.unwrap_or(ExitStatus::from_raw(0))),
+        Watched::Failed(dead) => {
+            let (rank, status) = blame(&mut workers, dead, log);
+            stop(&mut workers, spec.grace, log);
+            Outcome::Failed { rank, status }
+        }
+    };
+    relays.wait();
+    Ok(outcome)
+}
+
+/// Starts a worker per rank of `plan`, each of its pipes relayed to `log` by a thread of its own.
+/// If one cannot be started, those already running are stopped.
+fn spawn_group(
+    spec: &WorkerSpec,
+    plan: &LaunchPlan,
+    restart: u32,
+    log: &Log,
+) -> Result<(Vec<Worker>, Relays)> {
     let (done_tx, done_rx) = mpsc::channel::<()>();
     let mut workers: Vec<Worker> = Vec::with_capacity(plan.workers.len());
     let mut readers = 0;
@@ -190,16 +211,34 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
         }
         workers.push(worker);
     }
-    drop(done_tx);
+    Ok((
+        workers,
+        Relays {
+            done: done_rx,
+            count: readers,
+        },
+    ))
+}
 
-    // Every failed worker, in the order its exit was seen (several can be seen in one poll).
+/// How watching a group ended.
+enum Watched {
+    /// Every worker ended successfully; the status last seen (none in an empty group).
+    Ended(Option<ExitStatus>),
+    /// Every failed worker (at least one), in the order its exit was seen (several can be seen
+    /// in one poll).
+    Failed(Vec<(usize, ExitStatus)>),
+}
+
+/// Polls the workers until one fails or all have ended, passing a stop request on to them once
+/// (SIGTERM).
+fn watch(workers: &mut [Worker], stop_requested: &AtomicBool, log: &Log) -> Result<Watched> {
     let mut dead: Vec<(usize, ExitStatus)> = Vec::new();
     let mut last_ok = None;
     let mut forwarded = false;
     while dead.is_empty() && workers.iter().any(|w| w.status.is_none()) {
-        if !forwarded && spec.stop.load(Ordering::Relaxed) {
+        if !forwarded && stop_requested.load(Ordering::Relaxed) {
             log.note("stop requested; passing SIGTERM to the workers");
-            signal(&mut workers, libc::SIGTERM);
+            signal(workers, libc::SIGTERM);
             forwarded = true;
         }
         for w in workers.iter_mut().filter(|w| w.status.is_none()) {
@@ -216,63 +255,81 @@ fn run_group(spec: &WorkerSpec, plan: &LaunchPlan, restart: u32, log: &Log) -> R
             std::thread::sleep(Duration::from_millis(25));
         }
     }
-    let mut failed = None;
-    if let Some(&first) = dead.first() {
-        // Peers of a dead worker fail within moments (their sockets close), and the dead one may
-        // be reaped after them (a killed process with a large heap takes a while to go): whichever
-        // exit was polled first, the cause is a worker that stopped on a deterministic error, or
-        // else one killed by a signal, if one shows up soon.
-        let fatal = |s: &ExitStatus| s.code() == Some(EXIT_FATAL.into());
-        let deadline = Instant::now() + Duration::from_secs(2);
-        while !dead.iter().any(|(_, s)| s.signal().is_some() || fatal(s))
-            && workers.iter().any(|w| w.status.is_none())
-            && Instant::now() < deadline
-        {
-            std::thread::sleep(Duration::from_millis(25));
-            for w in workers.iter_mut().filter(|w| w.status.is_none()) {
-                if let Ok(Some(status)) = w.child.try_wait() {
-                    w.status = Some(status);
-                    if !status.success() {
-                        dead.push((w.rank.rank, status));
-                    }
+    Ok(match dead.is_empty() {
+        true => Watched::Ended(last_ok),
+        false => Watched::Failed(dead),
+    })
+}
+
+/// Which of the `dead` (at least one, in the order seen) caused the group's failure, noted in
+/// the log with the others.
+///
+/// Peers of a dead worker fail within moments (their sockets close), and the dead one may be
+/// reaped after them (a killed process with a large heap takes a while to go): whichever exit was
+/// polled first, the cause is a worker that stopped on a deterministic error, or else one killed
+/// by a signal, if one shows up soon.
+fn blame(
+    workers: &mut [Worker],
+    mut dead: Vec<(usize, ExitStatus)>,
+    log: &Log,
+) -> (usize, ExitStatus) {
+    let first = dead[0];
+    let fatal = |s: &ExitStatus| s.code() == Some(EXIT_FATAL.into());
+    let deadline = Instant::now() + Duration::from_secs(2);
+    while !dead.iter().any(|(_, s)| s.signal().is_some() || fatal(s))
+        && workers.iter().any(|w| w.status.is_none())
+        && Instant::now() < deadline
+    {
+        std::thread::sleep(Duration::from_millis(25));
+        for w in workers.iter_mut().filter(|w| w.status.is_none()) {
+            if let Ok(Some(status)) = w.child.try_wait() {
+                w.status = Some(status);
+                if !status.success() {
+                    dead.push((w.rank.rank, status));
                 }
             }
         }
-        let cause = (dead.iter().find(|(_, s)| fatal(s)))
-            .or_else(|| dead.iter().find(|(_, s)| s.signal().is_some()))
-            .copied()
-            .unwrap_or(first);
-        let others: Vec<String> = dead
-            .iter()
-            .filter(|d| d.0 != cause.0)
-            .map(|(r, s)| format!("rank {r} {}", describe(*s)))
-            .collect();
-        let also = if others.is_empty() {
-            String::new()
-        } else {
-            format!(" ({})", others.join(", "))
-        };
-        log.note(&format!(
-            "rank {} {}{also}; stopping the others",
-            cause.0,
-            describe(cause.1)
-        ));
-        failed = Some(cause);
-        stop(&mut workers, spec.grace, log);
     }
-    // The relays end at EOF; a grandchild still holding a pipe must not hold us forever.
-    let deadline = Instant::now() + Duration::from_secs(2);
-    for _ in 0..readers {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if done_rx.recv_timeout(left).is_err() {
-            break;
+    let cause = (dead.iter().find(|(_, s)| fatal(s)))
+        .or_else(|| dead.iter().find(|(_, s)| s.signal().is_some()))
+        .copied()
+        .unwrap_or(first);
+    let others: Vec<String> = dead
+        .iter()
+        .filter(|d| d.0 != cause.0)
+        .map(|(r, s)| format!("rank {r} {}", describe(*s)))
+        .collect();
+    let also = if others.is_empty() {
+        String::new()
+    } else {
+        format!(" ({})", others.join(", "))
+    };
+    log.note(&format!(
+        "rank {} {}{also}; stopping the others",
+        cause.0,
+        describe(cause.1)
+    ));
+    cause
+}
+
+/// The threads relaying a group's output; each says when its pipe ends.
+struct Relays {
+    done: mpsc::Receiver<()>,
+    count: usize,
+}
+
+impl Relays {
+    /// Returns once every relay has reached EOF, or after 2 s: a grandchild still holding a pipe
+    /// must not hold us forever.
+    fn wait(self) {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        for _ in 0..self.count {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if self.done.recv_timeout(left).is_err() {
+                break;
+            }
         }
     }
-    Ok(match (failed, last_ok) {
-        (Some((rank, status)), _) => Outcome::Failed { rank, status },
-        (None, Some(status)) => Outcome::Finished(status),
-        (None, None) => Outcome::Finished(ExitStatus::from_raw(0)),
-    })
 }
 
 fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) -> Result<Child> {

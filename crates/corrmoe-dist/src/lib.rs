@@ -1,6 +1,6 @@
 //! Data parallelism for corrmoe, torchrun-style: who the ranks are ([`ranks`]), where they meet
-//! ([`rendezvous`]), and how gradients are averaged ([`collective`]; NCCL in `nccl` behind the
-//! `cuda` feature).
+//! ([`rendezvous`]), and how gradients are averaged ([`collective`]; the CPU ring in [`ring`],
+//! NCCL in `nccl` behind the `cuda` feature).
 //!
 //! A worker's life: [`plan_launch`] says which rank it is, [`connect`] meets the others at rank
 //! 0's store ([`Rendezvous`]) and returns the [`Collective`] ([`Solo`], [`TcpRing`], or `Nccl`)
@@ -12,13 +12,15 @@ mod error;
 pub mod nccl;
 pub mod ranks;
 pub mod rendezvous;
+pub mod ring;
 
-pub use collective::{Collective, Solo, TcpRing, Transport, connect};
+pub use collective::{Collective, Solo, Transport, connect};
 pub use error::{DistError, Secs};
 #[cfg(feature = "cuda")]
 pub use nccl::Nccl;
 pub use ranks::{LaunchFlags, LaunchPlan, Mode, Source, WorkerRank, plan_launch};
 pub use rendezvous::{Rendezvous, RendezvousConfig, StoreServer};
+pub use ring::TcpRing;
 
 /// CUDA devices this process can see (0 without the `cuda` feature or without a driver): the
 /// default number of workers on a node.

@@ -7,11 +7,9 @@
 //! points). The model knows nothing of training schedules, data files or processes: PMix
 //! randomness comes in from outside ([`pmix::PmixNoise`]), so the trainer owns every RNG.
 
-pub mod affine;
 pub mod eight_point;
 pub mod flow_attention;
-pub mod flow_cpu;
-pub mod gelu;
+pub mod kernels;
 pub mod knn;
 pub mod layers;
 pub mod mdab;
@@ -22,6 +20,8 @@ pub mod pmix;
 pub mod stage;
 
 pub use eight_point::{episym, weighted_eight_point};
+// Where the shared kernels lived before they had a module of their own.
+pub use kernels::{affine, gelu};
 pub use network::{CorrMoe, Output, min_points};
 pub use pmix::{PmixNoise, PmixSampler};
 

@@ -17,7 +17,7 @@ use burn::backend::{Autodiff, Backend, Flex, backend_extension, tensor::FloatTen
 use burn::tensor::{Shape, TensorData};
 use rayon::prelude::*;
 
-use crate::affine::{View, column_sums, product};
+use crate::kernels::affine::{View, column_sums, product};
 
 /// The core of flow attention on `q, k, v: [B, N, D]` (the projections, before the sigmoid
 /// kernels) with `heads` heads: `[B, N, D]`, before the output projection.

@@ -1,6 +1,8 @@
 //! Flowformer's linear-complexity flow attention (spec 2.7): sigmoid kernels, flow conservation,
 //! source competition and sink allocation; no `N x N` matrix.
 
+pub mod cpu;
+
 use burn::backend::Dispatch;
 use burn::module::Module;
 use burn::nn::Linear;
@@ -8,9 +10,9 @@ use burn::prelude::*;
 use burn::tensor::DType;
 use burn::tensor::activation::{sigmoid, softmax};
 
-use crate::affine::apply;
-use crate::flow_cpu::FlowOps;
+use crate::kernels::affine::apply;
 use crate::layers::linear;
+use cpu::FlowOps;
 
 #[derive(Module, Debug)]
 pub struct FlowAttention {
@@ -45,8 +47,8 @@ impl FlowAttention {
 }
 
 /// The attention between the projections `q, k, v: [B, N, D]` split into `heads` heads:
-/// `[B, N, D]`, before the output projection. On flex f32 tensors one CPU kernel
-/// ([`crate::flow_cpu`]), elsewhere [`attend_in_ops`].
+/// `[B, N, D]`, before the output projection. On flex f32 tensors one CPU kernel ([`cpu`]),
+/// elsewhere [`attend_in_ops`].
 pub fn attend(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, eps: f64) -> Tensor<3> {
     if q.dtype() != DType::F32 || q.device().without_autodiff() != Device::flex() {
         return attend_in_ops(q, k, v, heads, eps);
