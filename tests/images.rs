@@ -309,9 +309,10 @@ fn dump_of_posed_photographs_reproduces_the_reference_dump_and_its_labels() {
         let ours = Dump::open(&out, 0).unwrap();
         let reference = Dump::open(fixture(), 0).unwrap();
         let file = hdf5::File::open(&out).unwrap();
-        for attr in ["source", "features", "selection", "scene"] {
+        for attr in ["source", "features", "matching", "labels", "selection"] {
             assert!(file.attr(attr).is_ok(), "attribute {attr} missing");
         }
+        assert_eq!(ours.scene(0), Some("temple"), "the list's folder names the scene");
         let mut compared = 0;
         for i in 0..ours.len() {
             let pair = ours.read_pair(i).unwrap();
