@@ -634,9 +634,12 @@ fn fine_tune(dir: &Path, args: &[&str]) -> std::process::Output {
 fn training_starts_from_the_shipped_weights_when_asked() {
     let tmp = tempfile::tempdir().unwrap();
     let text = ok(&fine_tune(tmp.path(), &[]));
-    // the digest of the file's parameters as loaded, which the model card names
+    // the digest of the file's parameters as loaded, which the model's card names
     let card = std::fs::read_to_string(repo().join("models/README.md")).unwrap();
     let card_digest = card
+        .split("# corrmoe-compact-synthetic")
+        .nth(1)
+        .unwrap()
         .split("param-digest `")
         .nth(1)
         .and_then(|s| s.split('`').next())
