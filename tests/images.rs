@@ -312,7 +312,11 @@ fn dump_of_posed_photographs_reproduces_the_reference_dump_and_its_labels() {
         for attr in ["source", "features", "matching", "labels", "selection"] {
             assert!(file.attr(attr).is_ok(), "attribute {attr} missing");
         }
-        assert_eq!(ours.scene(0), Some("temple"), "the list's folder names the scene");
+        assert_eq!(
+            ours.scene(0),
+            Some("temple"),
+            "the list's folder names the scene"
+        );
         let mut compared = 0;
         for i in 0..ours.len() {
             let pair = ours.read_pair(i).unwrap();
