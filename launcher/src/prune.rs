@@ -47,19 +47,42 @@ pub struct PruneArgs {
     /// Use the best checkpoint of a run directory instead of the latest.
     #[arg(long)]
     pub best: bool,
-    /// Intrinsics of image 1 for text input.
-    #[arg(long, value_name = "FX,FY,CX,CY")]
-    pub k1: Option<String>,
-    /// Intrinsics of image 2 for text input.
-    #[arg(long, value_name = "FX,FY,CX,CY")]
-    pub k2: Option<String>,
-    /// Intrinsics of both images for text input: two lines, each `fx fy cx cy` or the nine
-    /// entries of K row by row.
-    #[arg(long, conflicts_with_all = ["k1", "k2"])]
-    pub cameras: Option<PathBuf>,
+    /// For text input.
+    #[command(flatten)]
+    pub cameras: Cameras,
     /// Most pairs per network pass (pairs with equal N share a pass).
     #[arg(long, default_value_t = 8, value_parser = crate::flags::positive)]
     pub batch: usize,
+}
+
+/// The intrinsics of the two images, in pixels (`prune`'s text input, `match`).
+#[derive(Args)]
+pub struct Cameras {
+    /// Intrinsics of image 1.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    pub k1: Option<String>,
+    /// Intrinsics of image 2.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    pub k2: Option<String>,
+    /// Intrinsics of both images: two lines, each `fx fy cx cy` or the nine entries of K row by
+    /// row.
+    #[arg(long, conflicts_with_all = ["k1", "k2"])]
+    pub cameras: Option<PathBuf>,
+}
+
+impl Cameras {
+    fn given(&self) -> bool {
+        self.k1.is_some() || self.k2.is_some() || self.cameras.is_some()
+    }
+
+    /// K of both images, `None` if none was given.
+    pub fn intrinsics(&self) -> anyhow::Result<Option<(Matrix3<f64>, Matrix3<f64>)>> {
+        intrinsics(
+            self.k1.as_deref(),
+            self.k2.as_deref(),
+            self.cameras.as_deref(),
+        )
+    }
 }
 
 /// One pair to prune: its normalised correspondences and what names it.
@@ -249,7 +272,7 @@ fn read_input(args: &PruneArgs, min: usize) -> anyhow::Result<(Vec<Input>, Vec<S
     };
     if is_hdf5(&args.input) {
         ensure!(
-            args.k1.is_none() && args.k2.is_none() && args.cameras.is_none(),
+            !args.cameras.given(),
             "{file}: a dump holds normalised coordinates; --k1, --k2 and --cameras are for text input"
         );
         let dump = Dump::open(&args.input, 0)?;
@@ -263,7 +286,7 @@ fn read_input(args: &PruneArgs, min: usize) -> anyhow::Result<(Vec<Input>, Vec<S
             })?;
         }
     } else {
-        let (k1, k2) = intrinsics(args.k1.as_deref(), args.k2.as_deref(), args.cameras.as_deref())?
+        let (k1, k2) = args.cameras.intrinsics()?
             .with_context(|| {
                 format!(
                     "{file}: pixel matches need the intrinsics of both images: --k1 and --k2, or --cameras"
@@ -342,7 +365,7 @@ pub fn camera(v: &[f64], at: &str) -> anyhow::Result<Matrix3<f64>> {
 }
 
 /// The intrinsics given by `--cameras` (two lines) or by `--k1` and `--k2`; `None` if neither.
-pub fn intrinsics(
+fn intrinsics(
     k1: Option<&str>,
     k2: Option<&str>,
     cameras: Option<&Path>,

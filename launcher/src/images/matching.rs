@@ -16,7 +16,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde_json::json;
 
 use super::MatchArgs;
-use crate::prune::{self, Input, commit, intrinsics, inverse, json_doc, write_json_value};
+use crate::prune::{self, Input, commit, inverse, json_doc, write_json_value};
 
 /// Most kept (green) and rejected (red) matches drawn.
 const DRAWN: (usize, usize) = (250, 100);
@@ -35,11 +35,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         );
     }
     let sift = args.sift.sift();
-    let given = intrinsics(
-        args.k1.as_deref(),
-        args.k2.as_deref(),
-        args.cameras.as_deref(),
-    )?;
+    let given = args.cameras.intrinsics()?;
     let dev = device(&args.device.parse::<DeviceSpec>()?)?;
     let trained = load_trained(&args.model, args.best, &dev)?;
     let min = min_points(&trained.experiment.model);

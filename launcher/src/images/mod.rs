@@ -30,15 +30,9 @@ pub struct MatchArgs {
     pub image1: PathBuf,
     /// The second image.
     pub image2: PathBuf,
-    /// Intrinsics of image 1 in pixels.
-    #[arg(long, value_name = "FX,FY,CX,CY")]
-    pub k1: Option<String>,
-    /// Intrinsics of image 2 in pixels.
-    #[arg(long, value_name = "FX,FY,CX,CY")]
-    pub k2: Option<String>,
-    /// Intrinsics of both images: two lines, each `fx fy cx cy` or the nine entries of K.
-    #[arg(long, conflicts_with_all = ["k1", "k2"])]
-    pub cameras: Option<PathBuf>,
+    /// Without them, COLMAP's guess (focal 1.2 x the larger side, principal point at the centre).
+    #[command(flatten)]
+    pub cameras: crate::prune::Cameras,
     /// Also estimate the pose with RANSAC on the kept matches.
     #[arg(long)]
     pub ransac: bool,
