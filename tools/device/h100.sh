@@ -18,7 +18,9 @@ nccl_dir=$(python3 -c 'import nvidia.nccl, os; print(os.path.join(list(nvidia.nc
 [ -f "$nccl_dir/libnccl.so.2" ] || nccl_dir=$(dirname "$(find / -name libnccl.so.2 -path '*site-packages*' 2>/dev/null | head -1)")
 echo "NCCL from $nccl_dir"
 mkdir -p /tmp/nccl && ln -sf "$nccl_dir/libnccl.so.2" /tmp/nccl/libnccl.so
-# The binary links libhdf5 dynamically and the image may lack it: .device/lib carries it.
+# The binary links libhdf5 dynamically and the image may lack it: .device/lib carries it (or
+# .device/lib.txz, compressed by prepare.sh).
+if [ ! -d .device/lib ] && [ -f .device/lib.txz ]; then mkdir -p .device/lib && tar -xJf .device/lib.txz -C .device/lib; fi
 export LD_LIBRARY_PATH="/tmp/nccl:$PWD/.device/lib:${LD_LIBRARY_PATH:-}"
 export NCCL_NVLS_ENABLE=0
 BIN=/tmp/corrmoe-launch BASE=/tmp/corrmoe-base

@@ -23,5 +23,8 @@ bin="$CARGO_TARGET_DIR/release/corrmoe-launch"
 mkdir -p .device/lib
 # The C runtime is the device's own; everything else the binary links (libhdf5 and its needs) travels.
 cp -L $(ldd "$bin" | awk '/=>/ {print $3}' | grep -v -E '/lib(c|m|gcc_s|pthread|dl|rt|resolv)\.so') .device/lib/
+# The same libraries xz-compressed (6 MB instead of 20), for calls whose carry (64 MiB in all)
+# also takes the real training dumps: carry .device/lib.txz instead of .device/lib.
+tar -cf - -C .device/lib . | xz -T2 -6 > .device/lib.txz
 rm -rf .device/torch-ref && cp -r ../shared/tools/torch-ref .device/torch-ref
 du -sh .device/*
