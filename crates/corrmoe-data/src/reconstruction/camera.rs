@@ -43,7 +43,7 @@ impl CameraModel {
         MODELS.iter().find(|m| m.0 == self).expect("listed").1
     }
 
-    fn params(self) -> usize {
+    pub(crate) fn params(self) -> usize {
         MODELS.iter().find(|m| m.0 == self).expect("listed").3
     }
 

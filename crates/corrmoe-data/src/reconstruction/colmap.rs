@@ -182,12 +182,7 @@ fn cameras_bin(file: &Path) -> Result<HashMap<i64, Camera>> {
         let id = b.i32()?;
         let model = CameraModel::from_id(file, b.i32()?)?;
         let (width, height) = (b.u64()?, b.u64()?);
-        let count = match model {
-            CameraModel::SimplePinhole => 3,
-            CameraModel::Pinhole | CameraModel::SimpleRadial => 4,
-            CameraModel::Radial => 5,
-            CameraModel::OpenCv => 8,
-        };
+        let count = model.params();
         let params = (0..count).map(|_| b.f64()).collect::<Result<Vec<_>>>()?;
         cameras.insert(
             i64::from(id),
