@@ -97,9 +97,10 @@ for stage in "$@"; do
       timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
     profile)
-      # Every kernel timed (cubecl's profiler syncs after each), summed by name over 3 steps.
+      # Every kernel timed (cubecl's profiler syncs after each), summed by name over the steps.
       cubecl_toml "$(printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' /tmp/profile.log)"
-      timeout 200 $BIN bench --device cuda --batch 32 --n 2000 --steps 2 --warmup 1 >/dev/null 2>&1
+      timeout ${PROFILE_LIMIT:-200} $BIN bench --device cuda --batch 32 --n 2000 \
+        --steps ${PROFILE_STEPS:-2} --warmup 1 >/dev/null 2>&1
       cubecl_toml
       python3 tools/device/profile_summary.py /tmp/profile.log | tee "$OUT/profile.txt" ;;
     phases)

@@ -8,6 +8,7 @@ use burn::tensor::activation::relu;
 
 use crate::affine::apply;
 use crate::gelu::gelu;
+use crate::rows;
 
 /// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
 pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
@@ -48,25 +49,31 @@ impl BatchNorm {
         let dims = x.dims();
         let c = dims[D - 1];
         let rows = x.shape().num_elements() / c;
-        let flat: Tensor<2> = x.reshape([rows, c]);
-        let (mean, var) = match self.uses_batch_stats(&flat) {
+        let g = rows::groups(rows, &x.device());
+        self.forward_in_groups(x.reshape([g, rows / g, c]))
+            .reshape(dims)
+    }
+
+    /// [`Self::forward`] of `x: [G, M, C]`, the rows in `G` groups (`crate::rows`).
+    pub fn forward_in_groups(&self, x: Tensor<3>) -> Tensor<3> {
+        let [g, m, c] = x.dims();
+        let (mean, var) = match self.uses_batch_stats(&x) {
             true => {
-                let (var, mean) = flat.clone().var_mean_bias(0);
-                self.track(
-                    mean.clone().squeeze_dim(0),
-                    var.clone().squeeze_dim(0),
-                    rows,
-                );
+                let mean = rows::mean_rows(x.clone()); // [1,1,C]
+                let centred = x.clone() - rows::per_group(mean.clone(), g);
+                let var = rows::mean_rows(centred.square());
+                self.track(mean.clone().reshape([c]), var.clone().reshape([c]), g * m);
                 (mean, var)
             }
             false => {
-                let (mean, var) = self.running(&flat.device());
-                (mean.unsqueeze_dim(0), var.unsqueeze_dim(0))
+                let (mean, var) = self.running(&x.device());
+                (mean.reshape([1, 1, c]), var.reshape([1, 1, c]))
             }
         };
-        let y = (flat - mean) / (var + self.eps).sqrt() * self.gamma.val().unsqueeze_dim(0)
-            + self.beta.val().unsqueeze_dim(0);
-        y.reshape(dims)
+        let per_group = |t: Tensor<3>| rows::per_group(t, g);
+        (x - per_group(mean)) / per_group((var + self.eps).sqrt())
+            * per_group(self.gamma.val().reshape([1, 1, c]))
+            + per_group(self.beta.val().reshape([1, 1, c]))
     }
 
     /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
@@ -102,20 +109,33 @@ impl BatchNorm {
     /// followed by a batch norm.
     pub fn forward_instance_normed(&self, x: Tensor<3>, eps: f64) -> Tensor<3> {
         let [b, l, c] = x.dims();
-        let (var, mean) = x.clone().var_mean_bias(1); // [B,1,C]
+        let g = rows::groups(l, &x.device());
+        self.instance_normed_in_groups(x.reshape([b, g, l / g, c]), eps)
+            .reshape([b, l, c])
+    }
+
+    /// [`Self::forward_instance_normed`] of `x: [B, G, M, C]`, each sample's `L` entries in `G`
+    /// groups (`crate::rows`).
+    pub fn instance_normed_in_groups(&self, x: Tensor<4>, eps: f64) -> Tensor<4> {
+        let [b, g, m, c] = x.dims();
+        let mean = rows::mean_rows(x.clone()); // [B,1,1,C]
+        let centred = x - rows::per_group(mean, g);
+        let var = rows::mean_rows(centred.clone().square());
         let inv_std = (var.clone() + eps).sqrt().recip();
-        let (bn_mean, bn_var) = match self.uses_batch_stats(&x) {
+        let (bn_mean, bn_var) = match self.uses_batch_stats(&centred) {
             true => {
-                let bn_var = (var.clone() / (var + eps)).mean_dim(0); // [1,1,C]
-                let zero = Tensor::zeros([c], &x.device());
-                self.track(zero.clone(), bn_var.clone().reshape([c]), b * l);
+                let bn_var = (var.clone() / (var + eps)).mean_dim(0); // [1,1,1,C]
+                let zero = Tensor::zeros([c], &centred.device());
+                self.track(zero.clone(), bn_var.clone().reshape([c]), b * g * m);
                 (zero, bn_var.reshape([c]))
             }
-            false => self.running(&x.device()),
+            false => self.running(&centred.device()),
         };
         let gain = self.gamma.val() / (bn_var + self.eps).sqrt(); // [C]
         let shift = self.beta.val() - bn_mean * gain.clone();
-        (x - mean) * (inv_std * gain.reshape([1, 1, c])) + shift.reshape([1, 1, c])
+        let scale = rows::per_group(inv_std * gain.reshape([1, 1, 1, c]), g); // [B,G,1,C]
+        let shift = shift.reshape([1, 1, 1, c]).expand([b, g, 1, c]); // summed axis by axis
+        centred * scale + shift
     }
 
     fn uses_batch_stats<const D: usize>(&self, x: &Tensor<D>) -> bool {

@@ -17,6 +17,7 @@ pub mod moe;
 pub mod network;
 pub mod order_aware;
 pub mod pmix;
+pub mod rows;
 pub mod stage;
 
 pub use eight_point::{episym, weighted_eight_point};

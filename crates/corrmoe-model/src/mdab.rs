@@ -67,7 +67,7 @@ impl Mdab {
     /// The embedding `W [f_i, f_i - f_j] + b` of the edges from each point `i` of `x: [B, N, C]`
     /// to its neighbours `j` in `idx: [B, N, k]`: `[B, N, k, C]`.
     ///
-    /// With `W = [W1; W2]` it equals `f_i (W1 + W2) - f_j W2 + b`: two GEMMs over the N points
+    /// With `W = [W1; W2]` it equals `f_i (W1 + W2) + b - f_j W2`: two GEMMs over the N points
     /// and a gather, instead of building the `[B, N, k, 2C]` edge tensor and a GEMM over `N k`
     /// rows (the explicit branch's largest memory traffic).
     pub fn embed_edges(&self, x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
@@ -75,13 +75,12 @@ impl Mdab {
         let w = self.embed.weight.val(); // [2C, C]
         let w2 = w.clone().slice([c..2 * c, 0..c]);
         let w12 = w.slice([0..c, 0..c]) + w2.clone();
-        let centre = affine::linear(x.clone(), w12, None); // [B,N,C]
+        // The bias on the N points, before the k neighbours: its gradient is then the linear
+        // layer's, not a sum over all B N k edges in one reduction (see `crate::rows`).
+        let bias = self.embed.bias.as_ref().map(|b| b.val());
+        let centre = affine::linear(x.clone(), w12, bias); // [B,N,C]
         let far = gather_neighbours(affine::linear(x, w2, None), idx); // [B,N,k,C]
-        let g = centre.unsqueeze_dim(2) - far;
-        match &self.embed.bias {
-            Some(bias) => g + bias.val().reshape([1, 1, 1, c]),
-            None => g,
-        }
+        centre.unsqueeze_dim(2) - far
     }
 
     /// `x: [B, N, C]` and its kNN graph `idx: [B, N, k]` -> `[B, N, k, C]`.

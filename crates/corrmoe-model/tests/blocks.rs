@@ -5,7 +5,7 @@ mod common;
 use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
-use corrmoe_model::affine::linear;
+use corrmoe_model::affine::{in_groups, linear};
 use corrmoe_model::flow_attention::{FlowAttention, attend, attend_in_ops};
 use corrmoe_model::gelu::gelu;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
@@ -557,6 +557,111 @@ fn gelu_is_the_exact_form_with_its_derivative() {
         worst_dx = worst_dx.max(dx_err);
     }
     println!("gelu: worst relative error {worst_y:e}, derivative's absolute error {worst_dx:e}");
+}
+
+#[test]
+fn rows_in_groups_give_the_same_norms_linear_maps_and_gradients() {
+    // The GPU backends' two-level form (`corrmoe_model::rows`) against the CPU's one group:
+    // values, the gradients of input and parameters, and the running estimates.
+    use burn::module::Param;
+    use corrmoe_model::layers::BatchNorm;
+    let device = Device::flex().autodiff();
+    let (b, l, c, g) = (3, 40, 5, 8);
+    let x = tensor3(&random(11, b * l * c), [b, l, c], &device).require_grad();
+    let weights = tensor3(&random(12, b * l * c), [b, l, c], &device);
+    let tensor1 = |v: Vec<f32>| Tensor::<1>::from_floats(v.as_slice(), &device);
+    let norm = || {
+        let mut bn = BatchNorm::new(c, &device);
+        bn.gamma = Param::from_tensor(tensor1(random(13, c)) + 1.0);
+        bn.beta = Param::from_tensor(tensor1(random(14, c)));
+        bn
+    };
+    let running = |bn: &BatchNorm| {
+        values(Tensor::cat(
+            vec![bn.running_mean.value_sync(), bn.running_var.value_sync()],
+            0,
+        ))
+    };
+    // (name, one group, g groups): each output is [b, l, c]
+    type Pair = (
+        Tensor<3>,
+        Tensor<3>,
+        Vec<Tensor<1>>,
+        Vec<Tensor<1>>,
+        Vec<f32>,
+        Vec<f32>,
+    );
+    let batch_norm = || -> Pair {
+        let (one, many) = (norm(), norm());
+        let y1 = one.forward(x.clone());
+        let yg = many
+            .forward_in_groups(x.clone().reshape([g, b * l / g, c]))
+            .reshape([b, l, c]);
+        let params = |bn: &BatchNorm| vec![bn.gamma.val(), bn.beta.val()];
+        (
+            y1,
+            yg,
+            params(&one),
+            params(&many),
+            running(&one),
+            running(&many),
+        )
+    };
+    let instance_norm = || -> Pair {
+        let (one, many) = (norm(), norm());
+        let y1 = one.forward_instance_normed(x.clone(), 1e-3);
+        let yg = many
+            .instance_normed_in_groups(x.clone().reshape([b, g, l / g, c]), 1e-3)
+            .reshape([b, l, c]);
+        let params = |bn: &BatchNorm| vec![bn.gamma.val(), bn.beta.val()];
+        (
+            y1,
+            yg,
+            params(&one),
+            params(&many),
+            running(&one),
+            running(&many),
+        )
+    };
+    let linear_map = || -> Pair {
+        let w = tensor1(random(15, c * c)).require_grad(); // a leaf of rank 1, as the bias
+        let bias = tensor1(random(16, c)).require_grad();
+        let y1 = linear(x.clone(), w.clone().reshape([c, c]), Some(bias.clone()));
+        let yg = in_groups(x.clone(), w.clone().reshape([c, c]), Some(bias.clone()), g);
+        (
+            y1,
+            yg,
+            vec![w.clone(), bias.clone()],
+            vec![w, bias],
+            vec![],
+            vec![],
+        )
+    };
+    for (name, run) in [
+        ("batch norm", &batch_norm as &dyn Fn() -> Pair),
+        ("instance and batch norm", &instance_norm),
+        ("linear", &linear_map),
+    ] {
+        let (y1, yg, p1, pg, r1, rg) = run();
+        assert_close(
+            &format!("{name}: y"),
+            &values(yg.clone()),
+            &values(y1.clone()),
+            1e-5,
+        );
+        let grads1 = (y1 * weights.clone()).sum().backward();
+        let gradsg = (yg * weights.clone()).sum().backward();
+        let dx = |grads| values(x.grad(grads).unwrap());
+        assert_close(&format!("{name}: dx"), &dx(&gradsg), &dx(&grads1), 1e-4);
+        for (i, (a, b)) in p1.iter().zip(&pg).enumerate() {
+            let (da, db) = (
+                values(a.grad(&grads1).unwrap()),
+                values(b.grad(&gradsg).unwrap()),
+            );
+            assert_close(&format!("{name}: parameter {i}"), &db, &da, 1e-4);
+        }
+        assert_close(&format!("{name}: running estimates"), &rg, &r1, 1e-5);
+    }
 }
 
 #[test]

@@ -5,7 +5,7 @@
 //! on fresh pages. For the edge layers (`[B N k, 128]`, 9 MB at B = 2, N = 1000) that made one
 //! product 13-16 ms where the `gemm` call itself takes 4-6 ms. On flex f32 tensors [`linear`] calls
 //! the `gemm` crate (the one burn-flex uses) into a `Vec<f32>` of its own, forward and backward;
-//! the cubecl backends keep burn's `linear`, which their fusion and autotune handle.
+//! the cubecl backends keep burn's operations, with the rows in groups (`crate::rows`).
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
@@ -16,6 +16,8 @@ use burn::module::Param;
 use burn::nn::Linear;
 use burn::tensor::{DType, Device, Shape, Tensor, TensorData};
 use rayon::prelude::*;
+
+use crate::rows;
 
 /// `layer.forward(x)`, through [`linear`].
 pub fn apply<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
@@ -30,7 +32,9 @@ pub fn linear<const D: usize>(
     bias: Option<Tensor<1>>,
 ) -> Tensor<D> {
     if x.dtype() != DType::F32 || x.device().without_autodiff() != Device::flex() {
-        return burn::tensor::module::linear(x, weight, bias);
+        let rows = x.shape().num_elements() / weight.dims()[0];
+        let g = rows::groups(rows, &x.device());
+        return in_groups(x, weight, bias, g);
     }
     // No bias is a zero one (constant: it gets no gradient).
     let bias = bias.unwrap_or_else(|| Tensor::zeros([weight.dims()[1]], &weight.device()));
@@ -39,6 +43,30 @@ pub fn linear<const D: usize>(
         weight.into_dispatch(),
         bias.into_dispatch(),
     ))
+}
+
+/// `x W + b` with the rows of `x` in `g` groups ([`rows::groups`] on the GPU backends): a
+/// batched product, so that the weight gradient is `g` products summed over the groups and the
+/// bias gradient a sum in two levels (burn's `linear` computes both over all rows at once, which
+/// the GPU backends run on a few threads).
+pub fn in_groups<const D: usize>(
+    x: Tensor<D>,
+    weight: Tensor<2>,
+    bias: Option<Tensor<1>>,
+    g: usize,
+) -> Tensor<D> {
+    let mut dims = x.dims();
+    let [cin, cout] = weight.dims();
+    let rows = x.shape().num_elements() / cin;
+    let y = x
+        .reshape([g, rows / g, cin])
+        .matmul(weight.unsqueeze::<3>());
+    let y = match bias {
+        Some(b) => y + rows::per_group(b.reshape([1, 1, cout]), g),
+        None => y,
+    };
+    dims[D - 1] = cout;
+    y.reshape(dims)
 }
 
 /// The map, for the backends that have a kernel of their own.
