@@ -23,7 +23,7 @@ use corrmoe_train::run_lock::{OWNER_VAR, RunLock};
 use corrmoe_train::trainer::{Resume, TrainOptions, TrainOutcome, train};
 
 use crate::RunArgs;
-use crate::supervise::{WorkerSpec, supervise};
+use crate::supervise::{WorkerSpec, describe, supervise};
 
 /// Where this node sits in a multi-process run (torchrun's flags, in its spellings with `-` or
 /// `_`; the environment of torchrun or SLURM fills in what is not given).
@@ -176,7 +176,7 @@ pub fn run(
                     Some(error) => bail!("training failed: {error} (log: {})", log.display()),
                     None => bail!(
                         "training failed: a worker {}; see {}",
-                        ended.status,
+                        describe(ended.status),
                         log.display()
                     ),
                 }

@@ -195,7 +195,9 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            let message = format!("{e:#}");
+            eprintln!("error: {message}");
+            supervise::leave_error(&message);
             if training && !restartable(&e) {
                 ExitCode::from(supervise::EXIT_FATAL)
             } else {

@@ -4,10 +4,9 @@
 //! number of times. Knows nothing of the model: a worker is a program, arguments and the rank
 //! variables of [`LaunchPlan::worker_env`].
 
-use std::collections::HashMap;
 use std::ffi::OsString;
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, ErrorKind, Read, Write};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
@@ -21,6 +20,11 @@ use corrmoe_dist::{LaunchPlan, WorkerRank};
 /// The environment variable that tells a worker how many times its group was restarted.
 pub const RESTART_VAR: &str = "CORRMOE_RESTART";
 
+/// The environment variable naming the file where a worker leaves its final error
+/// ([`leave_error`]): the supervisor's source for why a worker failed (its output is for people).
+/// Absent where no supervisor of ours started the worker (torchrun, srun, a plain run).
+pub const ERROR_FILE_VAR: &str = "CORRMOE_ERROR_FILE";
+
 /// A worker's exit status for an error that a restart would repeat (a configuration error, ranks
 /// out of step): the group stops at once instead of restarting.
 pub const EXIT_FATAL: u8 = 3;
@@ -29,7 +33,7 @@ pub const EXIT_FATAL: u8 = 3;
 pub const DEFAULT_GRACE: Duration = Duration::from_secs(10);
 
 /// What to run as a worker. Each one also gets `RANK`, `LOCAL_RANK`, `WORLD_SIZE`, ... from the
-/// plan and [`RESTART_VAR`]; its `LOCAL_RANK` is the GPU it should use.
+/// plan, [`RESTART_VAR`] and [`ERROR_FILE_VAR`]; its `LOCAL_RANK` is the GPU it should use.
 ///
 /// The arguments must not make the worker a launcher again (no `--nproc-per-node`/`--nnodes`/
 /// `--node-rank`): those flags take precedence over the rank variables in `plan_launch`.
@@ -67,17 +71,32 @@ impl WorkerSpec {
 }
 
 /// How a supervised group ended: success, or the exit status of the worker that failed first and
-/// the last `error: ...` line it printed.
+/// the error it left ([`ERROR_FILE_VAR`]; none when it was killed by a signal, or is a program
+/// that does not leave one).
 #[derive(Debug)]
 pub struct Ended {
     pub status: ExitStatus,
     pub error: Option<String>,
 }
 
+/// A worker's side of [`ERROR_FILE_VAR`]: leaves `message` for the supervisor, just before the
+/// worker exits with an error. Does nothing when no supervisor of ours started this process.
+pub fn leave_error(message: &str) {
+    let Some(path) = std::env::var_os(ERROR_FILE_VAR).map(PathBuf::from) else {
+        return;
+    };
+    if let Err(e) = corrmoe_data::write_atomic(&path, message.as_bytes()) {
+        eprintln!(
+            "corrmoe: writing the error for the launcher to {}: {e}",
+            path.display()
+        );
+    }
+}
+
 /// Runs `plan.workers` as processes until all exit. Returns success if they all succeed;
 /// otherwise, once `max_restarts` restarts of the whole group are used up (or at once when a
 /// worker exits with [`EXIT_FATAL`]), the worker that failed first. `Err` only when a worker
-/// cannot be started or the log not written.
+/// cannot be started, the log not written or a worker's error file not read.
 ///
 /// Spawn from a thread that outlives the workers (the main thread): see [`tie_to_parent`].
 pub fn supervise(
@@ -106,7 +125,7 @@ pub fn supervise(
                 });
             }
             Outcome::Failed { rank, status } if status.code() == Some(EXIT_FATAL.into()) => {
-                let error = log.last_error(rank);
+                let error = log.worker_error(rank)?;
                 log.note(&format!(
                     "rank {rank} stopped with an error that a restart would repeat: {}",
                     error.as_deref().unwrap_or("(no message)")
@@ -129,7 +148,7 @@ pub fn supervise(
                 ));
                 return Ok(Ended {
                     status,
-                    error: log.last_error(rank),
+                    error: log.worker_error(rank)?,
                 });
             }
         }
@@ -174,7 +193,7 @@ fn spawn_group(
     let mut workers: Vec<Worker> = Vec::with_capacity(plan.workers.len());
     let mut readers = 0;
     for rank in &plan.workers {
-        let child = match spawn(spec, plan, rank, restart) {
+        let child = match spawn(spec, plan, rank, restart, &log.error_file(rank.rank)) {
             Ok(child) => child,
             Err(e) => {
                 stop(&mut workers, spec.grace, log);
@@ -186,7 +205,7 @@ fn spawn_group(
             child,
             status: None,
         };
-        let prefix = (rank.rank, format!("[rank {}] ", rank.rank));
+        let prefix = format!("[rank {}] ", rank.rank);
         for pipe in [
             worker
                 .child
@@ -332,7 +351,26 @@ impl Relays {
     }
 }
 
-fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) -> Result<Child> {
+fn spawn(
+    spec: &WorkerSpec,
+    plan: &LaunchPlan,
+    rank: &WorkerRank,
+    restart: u32,
+    error_file: &Path,
+) -> Result<Child> {
+    // A message left by an earlier launch must not be taken for this one's.
+    match std::fs::remove_file(error_file) {
+        Err(e) if e.kind() != ErrorKind::NotFound => {
+            return Err(e).with_context(|| {
+                format!(
+                    "removing rank {}'s old error {}",
+                    rank.rank,
+                    error_file.display()
+                )
+            });
+        }
+        _ => {}
+    }
     let mut cmd = Command::new(&spec.program);
     cmd.args(&spec.args);
     if restart > 0 {
@@ -341,6 +379,7 @@ fn spawn(spec: &WorkerSpec, plan: &LaunchPlan, rank: &WorkerRank, restart: u32) 
     cmd.envs(spec.env.iter().map(|(k, v)| (k, v)))
         .envs(plan.worker_env(rank))
         .env(RESTART_VAR, restart.to_string())
+        .env(ERROR_FILE_VAR, error_file)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
@@ -413,7 +452,7 @@ fn stop(workers: &mut [Worker], grace: Duration, log: &Log) {
 }
 
 /// "exited with status 3" / "was killed by signal 9 (SIGKILL)".
-fn describe(status: ExitStatus) -> String {
+pub fn describe(status: ExitStatus) -> String {
     match (status.code(), status.signal()) {
         (Some(code), _) => format!("exited with status {code}"),
         (None, Some(sig)) => {
@@ -439,7 +478,7 @@ fn describe(status: ExitStatus) -> String {
 
 /// Copies a worker's pipe to the log line by line, with the rank prefix. Bytes pass unchanged
 /// (no UTF-8 requirement); a last line without newline is still written.
-fn relay(pipe: Box<dyn Read + Send>, (rank, prefix): &(usize, String), log: &Log) {
+fn relay(pipe: Box<dyn Read + Send>, prefix: &str, log: &Log) {
     let mut reader = BufReader::new(pipe);
     let mut line = Vec::new();
     loop {
@@ -450,24 +489,19 @@ fn relay(pipe: Box<dyn Read + Send>, (rank, prefix): &(usize, String), log: &Log
                 if line.last() == Some(&b'\n') {
                     line.pop();
                 }
-                if let Some(error) = line.strip_prefix(b"error: ") {
-                    log.errors
-                        .lock()
-                        .unwrap_or_else(|p| p.into_inner())
-                        .insert(*rank, String::from_utf8_lossy(error).into_owned());
-                }
                 log.line(prefix.as_bytes(), &line);
             }
         }
     }
 }
 
-/// Our stderr and the run's log file, written a whole line at a time; and each rank's last
-/// `error: ` line.
+/// Our stderr and the run's log file, written a whole line at a time; and beside the log, in a
+/// directory named after it (each node's launcher has a log of its own), the file where each rank
+/// leaves its final error.
 #[derive(Clone)]
 struct Log {
     file: Arc<Mutex<File>>,
-    errors: Arc<Mutex<HashMap<usize, String>>>,
+    errors: PathBuf,
 }
 
 impl Log {
@@ -481,15 +515,30 @@ impl Log {
             .append(true)
             .open(path)
             .with_context(|| format!("opening the log {}", path.display()))?;
+        let errors = path.with_extension("errors");
+        std::fs::create_dir_all(&errors).with_context(|| {
+            format!("creating the workers' error directory {}", errors.display())
+        })?;
         Ok(Log {
             file: Arc::new(Mutex::new(file)),
-            errors: Arc::default(),
+            errors,
         })
     }
 
-    fn last_error(&self, rank: usize) -> Option<String> {
-        let errors = self.errors.lock().unwrap_or_else(|p| p.into_inner());
-        errors.get(&rank).cloned()
+    /// The [`ERROR_FILE_VAR`] of rank `rank`.
+    fn error_file(&self, rank: usize) -> PathBuf {
+        self.errors.join(format!("rank{rank}"))
+    }
+
+    /// The message rank `rank` left in its error file, if it left one.
+    fn worker_error(&self, rank: usize) -> Result<Option<String>> {
+        let path = self.error_file(rank);
+        match std::fs::read(&path) {
+            Ok(bytes) => Ok(Some(String::from_utf8_lossy(&bytes).trim_end().to_owned())),
+            Err(e) if e.kind() == ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e)
+                .with_context(|| format!("reading rank {rank}'s error from {}", path.display())),
+        }
     }
 
     fn line(&self, prefix: &[u8], text: &[u8]) {
@@ -592,10 +641,14 @@ mod tests {
     fn a_killed_worker_reaped_after_its_failing_peer_is_named_the_cause() {
         let log = log_path("cause");
         // Rank 0 fails at once, as a peer whose socket closed does; rank 1, the real casualty,
-        // is only seen dead half a second later.
-        let spec = sh(r#"if [ "$RANK" = 0 ]; then exit 1; fi; sleep 0.5; kill -9 $$"#);
-        let status = supervise(&spec, &plan(2), 0, &log).unwrap().status;
-        assert_eq!(status.signal(), Some(libc::SIGKILL));
+        // is only seen dead half a second later and leaves no error.
+        let spec = sh(r#"if [ "$RANK" = 0 ]; then
+                printf 'rank 0: rank 1 closed the connection' > "$CORRMOE_ERROR_FILE"; exit 1
+            fi
+            sleep 0.5; kill -9 $$"#);
+        let ended = supervise(&spec, &plan(2), 0, &log).unwrap();
+        assert_eq!(ended.status.signal(), Some(libc::SIGKILL));
+        assert_eq!(ended.error, None);
         let text = read(&log);
         assert!(
             text.contains("[launcher] rank 1 was killed by signal 9 (SIGKILL) (rank 0 exited with status 1); stopping the others"),
@@ -639,10 +692,14 @@ mod tests {
     #[test]
     fn a_deterministic_error_stops_the_group_without_a_restart() {
         let log = log_path("fatal");
-        // Rank 1 fails as an out-of-step all-reduce does; rank 0 then loses its peer.
-        let spec = sh(r#"echo "try $CORRMOE_RESTART"
-            if [ "$RANK" = 1 ]; then echo "error: rank 1: all-reduce: out of step" >&2; exit 3; fi
-            sleep 0.2; echo "error: rank 0: rank 1 closed the connection" >&2; exit 1"#);
+        // Rank 1 fails as an out-of-step all-reduce does; rank 0 then loses its peer. Each says
+        // why on stderr and in its error file, as corrmoe's `main` does.
+        let spec = sh(
+            r#"fail() { echo "error: $1" >&2; printf '%s\n' "$1" > "$CORRMOE_ERROR_FILE"; }
+            echo "try $CORRMOE_RESTART"
+            if [ "$RANK" = 1 ]; then fail "rank 1: all-reduce: out of step"; exit 3; fi
+            sleep 0.2; fail "rank 0: rank 1 closed the connection"; exit 1"#,
+        );
         let ended = supervise(&spec, &plan(2), 3, &log).unwrap();
         assert_eq!(ended.status.code(), Some(3));
         assert_eq!(
@@ -653,6 +710,25 @@ mod tests {
         assert_eq!(text.matches("[rank 1] try ").count(), 1, "{text}");
         assert!(
             text.contains("[launcher] rank 1 stopped with an error that a restart would repeat: rank 1: all-reduce: out of step"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn a_worker_that_leaves_no_error_file_is_described_by_its_status_alone() {
+        let log = log_path("no-file");
+        // An `error: ` line on stderr is for people; the file of the first launch is not the
+        // second's.
+        let spec = sh(r#"echo "error: only on stderr" >&2
+            if [ "$CORRMOE_RESTART" = 0 ]; then printf 'first launch' > "$CORRMOE_ERROR_FILE"; fi
+            exit 5"#);
+        let ended = supervise(&spec, &plan(1), 1, &log).unwrap();
+        assert_eq!(ended.status.code(), Some(5));
+        assert_eq!(ended.error, None);
+        let text = read(&log);
+        assert!(text.contains("[rank 0] error: only on stderr"), "{text}");
+        assert!(
+            text.contains("[launcher] rank 0 exited with status 5; no restarts left (1 allowed)"),
             "{text}"
         );
     }
