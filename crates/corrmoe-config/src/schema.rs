@@ -313,6 +313,9 @@ pub struct TrainConfig {
     pub ess_start: u64,
     /// Clamp of the per-point essential loss.
     pub ess_margin: f64,
+    /// Weight of the experts' load-balancing term (Switch Transformer's, which uses 0.01 with
+    /// `model.gate = "switch"`); 0, the paper's recipe, leaves it out.
+    pub balance_weight: f64,
     /// A correspondence is an inlier iff its GT symmetric epipolar distance is below this.
     pub label_threshold: f64,
     pub checkpoint_every: u64,
@@ -347,6 +350,7 @@ impl Default for TrainConfig {
             ess_weight: 0.5,
             ess_start: 20_000,
             ess_margin: 0.1,
+            balance_weight: 0.0,
             label_threshold: corrmoe_geometry::INLIER_THRESHOLD,
             checkpoint_every: 10_000,
             keep_last: 3,

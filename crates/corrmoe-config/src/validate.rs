@@ -231,6 +231,13 @@ pub(crate) fn check(e: &Experiment) -> Result<(), Problem> {
         fail("train.ess_weight", t.ess_weight, "must be finite and >= 0")?;
     }
     positive_f("train.ess_margin", t.ess_margin)?;
+    if !(t.balance_weight.is_finite() && t.balance_weight >= 0.0) {
+        fail(
+            "train.balance_weight",
+            t.balance_weight,
+            "must be finite and >= 0",
+        )?;
+    }
     positive_f("train.label_threshold", t.label_threshold)?;
     positive("train.checkpoint_every", t.checkpoint_every)?;
     positive("train.keep_last", t.keep_last)?;

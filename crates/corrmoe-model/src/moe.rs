@@ -11,6 +11,7 @@ use crate::affine::apply;
 use crate::flow_attention::FlowAttention;
 use crate::gelu::gelu;
 use crate::layers::linear;
+use crate::rows;
 use corrmoe_config::{Dispatch, Gate, ModelConfig};
 
 /// Whether `dispatch` runs every expert on every token on `device` (`Auto`: everywhere but on
@@ -52,10 +53,14 @@ pub struct Moe {
     pub dense: bool,
 }
 
-/// What the router decided, for the caller's statistics.
+/// What the router decided, for the caller's statistics and the load-balancing loss.
 pub struct Routing {
     /// Selected experts `[B, N, k]`.
     pub selected: Tensor<3, Int>,
+    /// Switch Transformer's load-balancing term `E sum_e f_e P_e`: `f_e` the share of the top-k
+    /// assignments that went to expert `e` (no gradient), `P_e` the router's mean softmax
+    /// probability of `e` (the gradient to the router). 1 when both are uniform, up to `E`.
+    pub balance: Tensor<1>,
 }
 
 impl Moe {
@@ -84,15 +89,17 @@ impl Moe {
     /// Per-expert combination weights `[B, N, E]` (zero for unselected experts).
     pub fn weights(&self, z: Tensor<3>) -> (Tensor<3>, Routing) {
         let (top, selected) = z.clone().topk_with_indices(self.top_k, 2);
+        let probs = softmax(z.clone(), 2);
         let w = if self.switch_gate {
-            softmax(z.clone(), 2).gather(2, selected.clone())
+            probs.clone().gather(2, selected.clone())
         } else {
             softmax(top, 2)
         };
         let full = z
             .zeros_like()
             .scatter(2, selected.clone(), w, IndexingUpdateOp::Add);
-        (full, Routing { selected })
+        let balance = balance(&selected, probs);
+        (full, Routing { selected, balance })
     }
 
     /// `[B, N, D] -> [B, N, D]`: a token's output is the weighted sum, in expert order, of its
@@ -141,6 +148,24 @@ impl Moe {
         }
         (y.reshape([b, n, d]), routing)
     }
+}
+
+/// [`Routing::balance`] of the choices `selected: [B, N, k]` and the router's softmax `probs:
+/// [B, N, E]`.
+fn balance(selected: &Tensor<3, Int>, probs: Tensor<3>) -> Tensor<1> {
+    let [b, n, e] = probs.dims();
+    let k = selected.dims()[2];
+    let device = probs.device();
+    let picks = Tensor::ones([b, n, k], &device) / k as f64;
+    let assigned = Tensor::zeros([b, n, e], &device).scatter(
+        2,
+        selected.clone(),
+        picks,
+        IndexingUpdateOp::Add,
+    );
+    let g = rows::groups(b * n, &device);
+    let mean = |t: Tensor<3>| rows::mean_rows(t.reshape([g, b * n / g, e])).reshape([e]);
+    (mean(assigned) * mean(probs)).sum() * e as f64
 }
 
 /// `T = LN(T + FlowAttn(T)); T = LN(T + MoE(T))` (post-norm, [CHOICE] 14).

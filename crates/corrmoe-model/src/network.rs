@@ -34,6 +34,8 @@ pub struct Output {
     pub kept: [Tensor<2, Int>; 2],
     /// Selected experts of every Bi-Fusion layer, stage 1 then stage 2, `[B, n, top_k]` each.
     pub routing: Vec<Tensor<3, Int>>,
+    /// The load-balancing term (`moe::Routing::balance`), averaged over the Bi-Fusion layers `[1]`.
+    pub balance: Tensor<1>,
 }
 
 /// Smallest per-pair match count the network of `cfg` can process: `k` neighbours in each stage
@@ -187,6 +189,8 @@ impl CorrMoe {
         let inlier_logit: Tensor<2> = w2.clone().slice([0..b, 0..n2, 0..1]).reshape([b, n2]);
         let mut routing = s1.routing;
         routing.extend(s2.routing);
+        let layers = s1.balance.len() + s2.balance.len();
+        let balance = Tensor::cat([s1.balance, s2.balance].concat(), 0).sum() / layers as f64;
         Output {
             logits: vec![s1.w0, s1.w1, s2.w0, s2.w1, inlier_logit],
             labels,
@@ -195,6 +199,7 @@ impl CorrMoe {
             w2,
             kept: [idx1, idx2],
             routing,
+            balance,
         }
     }
 }

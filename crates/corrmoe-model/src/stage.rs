@@ -52,6 +52,8 @@ pub struct StageFeatures {
     pub h: Tensor<3>,
     /// Selected experts `[B, N, top_k]` of every Bi-Fusion layer.
     pub routing: Vec<Tensor<3, Int>>,
+    /// The load-balancing term of every Bi-Fusion layer (`moe::Routing::balance`).
+    pub balance: Vec<Tensor<1>>,
 }
 
 impl PruningStage {
@@ -99,15 +101,22 @@ impl PruningStage {
             t = reduce.forward(t);
         }
         let w0 = apply(&self.linear0, t.clone()).reshape([b, n]);
-        let mut routing = Vec::with_capacity(self.fusion.len());
+        let (mut routing, mut balance) = (Vec::new(), Vec::new());
         for layer in &self.fusion {
             let (next, r) = layer.forward(t);
             t = next;
             routing.push(r.selected);
+            balance.push(r.balance);
         }
         let h = self.pred.forward(t);
         let w1 = apply(&self.linear1, h.clone()).reshape([b, n]);
-        StageFeatures { w0, w1, h, routing }
+        StageFeatures {
+            w0,
+            w1,
+            h,
+            routing,
+            balance,
+        }
     }
 
     /// Stage 2's head on gathered features `[B, n, C] -> [B, n, 2]`.

@@ -218,6 +218,32 @@ fn moe_with(top_k: usize, gate: Gate) -> Moe {
 }
 
 #[test]
+fn the_balance_term_is_one_when_balanced_and_e_when_one_expert_takes_all() {
+    // 4 experts; logits of 12 tokens in [1, 12, 4]: far apart, so the softmax is nearly one-hot
+    let device = Device::flex().autodiff();
+    let logits = |expert_of: &dyn Fn(usize) -> usize| {
+        let z: Vec<f32> = (0..12)
+            .flat_map(|t| (0..4).map(move |e| (t, e)))
+            .map(|(t, e)| if e == expert_of(t) { 20.0 } else { 0.0 })
+            .collect();
+        Tensor::<3>::from_data(TensorData::new(z, [1, 12, 4]), &device).require_grad()
+    };
+    let balance = |z: Tensor<3>, top_k| values(moe_with(top_k, Gate::Switch).weights(z).1.balance);
+    let spread = logits(&|t| t % 4);
+    assert_close("balanced", &balance(spread.clone(), 1), &[1.0], 1e-4);
+    assert_close("top-2, balanced", &balance(spread, 2), &[1.0], 1e-4);
+    let collapsed = logits(&|_| 2);
+    assert_close("one expert", &balance(collapsed.clone(), 1), &[4.0], 1e-4);
+    // the router gets a gradient from it with either gate: towards the unused experts
+    for gate in [Gate::Paper, Gate::Switch] {
+        let (_, routing) = moe_with(1, gate).weights(collapsed.clone());
+        let grads = routing.balance.backward();
+        let dz = values(collapsed.grad(&grads).unwrap());
+        assert!(dz.iter().any(|g| g.abs() > 0.0), "{gate:?}: no gradient");
+    }
+}
+
+#[test]
 fn top_k_routing_picks_the_largest_logits_and_honours_k() {
     let device = Device::flex();
     let z = [0.1f32, 2.0, -1.0, 0.5, /**/ 3.0, 1.0, 2.5, -2.0];

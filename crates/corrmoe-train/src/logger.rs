@@ -110,12 +110,14 @@ fn losses(tb: &mut Tensorboard, step: u64, loss: &Loss) -> anyhow::Result<()> {
         .collect();
     terms.push(loss.essential.clone().inner());
     terms.push(loss.total.clone().inner());
+    terms.push(loss.balance.clone().inner());
     let values = to_host(Tensor::cat(terms, 0))?;
     for (i, v) in values[..5].iter().enumerate() {
         tb.scalar(&format!("loss/classification_{i}"), step, f64::from(*v));
     }
     tb.scalar("loss/essential", step, f64::from(values[5]));
     tb.scalar("loss/total", step, f64::from(values[6]));
+    tb.scalar("loss/balance", step, f64::from(values[7]));
     Ok(())
 }
 

@@ -1,5 +1,6 @@
 //! The training signal (spec 4): classification loss with adaptive temperature on the five
-//! supervised logit vectors, plus the essential loss on virtual correspondences.
+//! supervised logit vectors, plus the essential loss on virtual correspondences and, where
+//! asked for, the experts' load-balancing term.
 
 use burn::prelude::*;
 use burn::tensor::activation::log_sigmoid;
@@ -16,6 +17,8 @@ pub struct LossConfig {
     pub ess_start: u64,
     /// Per-point clamp of the essential term (0.1).
     pub ess_margin: f64,
+    /// Weight of the experts' load-balancing term (0: left out).
+    pub balance_weight: f64,
 }
 
 /// The loss of one step, every term still on the device.
@@ -25,6 +28,8 @@ pub struct Loss {
     pub classification: Vec<Tensor<1>>,
     /// The essential term (unweighted); zero before the warm-up ends.
     pub essential: Tensor<1>,
+    /// The experts' load-balancing term (unweighted; `Output::balance`).
+    pub balance: Tensor<1>,
 }
 
 /// CLNet's weighted BCE with adaptive temperature for one logit vector `o: [B, n]` against GT
@@ -61,10 +66,12 @@ impl LossConfig {
             ess_weight: t.ess_weight,
             ess_start: t.ess_start,
             ess_margin: t.ess_margin,
+            balance_weight: t.balance_weight,
         }
     }
 
-    /// `L = sum of the 5 classification terms + tau * L_ess` (the latter from `ess_start`).
+    /// `L = sum of the 5 classification terms + tau * L_ess` (the latter from `ess_start`),
+    /// `+ balance_weight * L_balance` where that weight is not 0.
     pub fn loss(&self, out: &Output, virt: Tensor<3>, step: u64) -> Loss {
         let labels = out.labels.as_ref().expect("training forward needs labels");
         let classification: Vec<Tensor<1>> = out
@@ -79,15 +86,19 @@ impl LossConfig {
             .cloned()
             .reduce(|a, b| a + b)
             .expect("five terms");
-        let total = if step >= self.ess_start {
+        let mut total = if step >= self.ess_start {
             cls + essential.clone() * self.ess_weight
         } else {
             cls
         };
+        if self.balance_weight > 0.0 {
+            total = total + out.balance.clone() * self.balance_weight;
+        }
         Loss {
             total,
             classification,
             essential,
+            balance: out.balance.clone(),
         }
     }
 }
