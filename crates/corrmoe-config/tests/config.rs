@@ -370,7 +370,12 @@ fn invalid_values_name_the_key() {
         ("", &["model.prune_ratio=1.0"], "model.prune_ratio", "1.0"),
         ("", &["model.pmix.p_end=1.5"], "model.pmix.p_end", "1.5"),
         ("", &["train.lr=0"], "train.lr", "0"),
-        ("", &["train.balance_weight=-0.01"], "train.balance_weight", "-0.01"),
+        (
+            "",
+            &["train.balance_weight=-0.01"],
+            "train.balance_weight",
+            "-0.01",
+        ),
         (
             "",
             &["train.select_metric=auc7"],
