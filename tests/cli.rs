@@ -203,6 +203,43 @@ fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
         !v["scenes"].as_array().unwrap().is_empty(),
         "per-scene table: {v}"
     );
+    // an evaluation setting changed from the command line: a looser inlier threshold recalls more
+    let looser = tmp.path().join("looser.json");
+    let args = |extra: &[&str]| {
+        let mut a = vec!["eval", "e", "--data", data.to_str().unwrap()];
+        a.extend(extra);
+        a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let run = |a: Vec<String>| {
+        launch(
+            &a.iter().map(String::as_str).collect::<Vec<_>>(),
+            tmp.path(),
+        )
+    };
+    let text = ok(&run(args(&[
+        "--set",
+        "eval.inlier_threshold=1e-2",
+        "--json",
+        looser.to_str().unwrap(),
+    ])));
+    assert!(text.contains("y_hat < 1e-2"), "{text}");
+    let w: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&looser).unwrap()).unwrap();
+    assert!(
+        w["recall"].as_f64() > v["recall"].as_f64(),
+        "{w} against {v}"
+    );
+    assert_eq!(
+        w["auc"], v["auc"],
+        "the pose does not use the inlier threshold"
+    );
+    let text = failed(&run(args(&["--set", "model.experts=4"])));
+    assert!(
+        text.contains("model.experts=4") && text.contains("eval.*"),
+        "{text}"
+    );
+    let text = failed(&run(args(&["--set", "eval.pose_threshold=-1"])));
+    assert!(text.contains("eval.pose_threshold"), "{text}");
 }
 
 #[test]

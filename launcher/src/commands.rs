@@ -140,6 +140,28 @@ pub struct EvalArgs {
     /// its own seed derived from this one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Change an evaluation setting, `eval.*` keys only (repeatable), e.g. `--set
+    /// eval.pose_threshold=1e-4`; the rest of the configuration is the trained run's.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+/// The `eval` section of `exp` with the `--set` overrides of `eval.*` keys applied (validated as
+/// the configuration they belong to).
+fn eval_settings(exp: &Experiment, set: &[String]) -> anyhow::Result<corrmoe_config::EvalConfig> {
+    if let Some(other) = set.iter().find(|s| !s.trim_start().starts_with("eval.")) {
+        bail!(
+            "--set {other}: eval changes eval.* keys only (the model, its data and its training are \
+             the evaluated run's)"
+        );
+    }
+    if set.is_empty() {
+        return Ok(exp.eval.clone());
+    }
+    let resolved = corrmoe_config::Loader::default()
+        .set(set)
+        .load_str("the evaluated configuration", &exp.to_toml())?;
+    Ok(resolved.eval)
 }
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
@@ -148,7 +170,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             if name != "ransac" {
                 bail!("--baseline {name}: unknown baseline (known: ransac)");
             }
-            let cfg = corrmoe_config::EvalConfig::default();
+            let cfg = eval_settings(&Experiment::default(), &args.set)?;
             let pairs = EvalPairs::new(Source::dump(&args.data, 8)?, 2)?;
             eval::evaluate(pairs, &cfg, None, |b| {
                 eval::ransac_baseline(b, &cfg, args.seed)
@@ -166,7 +188,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
                 None => format!("corrmoe:{}", trained.file.display()),
             };
             let ransac = args.ransac.then_some(args.seed);
-            eval::evaluate(pairs, &exp.eval, ransac, |b| predict(&model, b, &dev))?
+            let cfg = eval_settings(exp, &args.set)?;
+            eval::evaluate(pairs, &cfg, ransac, |b| predict(&model, b, &dev))?
                 .labelled(&label, &args.data)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),
