@@ -381,6 +381,41 @@ fn exported_safetensors_round_trip_the_parameters() {
     assert_eq!(from_run, from_st);
     let text = failed(&launch(&["export", run_s, "--out", "m.bin"], tmp.path()));
     assert!(text.contains(".safetensors"), "{text}");
+    // an evaluation setting the file carries: the same weights, the threshold that prune reports
+    ok(&launch(
+        &[
+            "export",
+            run_s,
+            "--out",
+            "t.safetensors",
+            "--set",
+            "eval.pose_threshold=3e-4",
+        ],
+        tmp.path(),
+    ));
+    assert_eq!(
+        digest(&tmp.path().join("t.safetensors"), tmp.path()),
+        st_digest
+    );
+    prune(
+        &["t.safetensors", "--input", "two.h5", "--output", "t.json"],
+        tmp.path(),
+    );
+    let t = read_json(&tmp.path().join("t.json"));
+    assert_eq!(t["pose_threshold"], 3e-4, "{t}");
+    assert_eq!(st["pose_threshold"], 3e-5, "{st}");
+    let text = failed(&launch(
+        &[
+            "export",
+            run_s,
+            "--out",
+            "u.safetensors",
+            "--set",
+            "model.experts=4",
+        ],
+        tmp.path(),
+    ));
+    assert!(text.contains("model.experts=4"), "{text}");
 }
 
 #[test]

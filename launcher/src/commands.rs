@@ -148,11 +148,14 @@ pub struct EvalArgs {
 
 /// The `eval` section of `exp` with the `--set` overrides of `eval.*` keys applied (validated as
 /// the configuration they belong to).
-fn eval_settings(exp: &Experiment, set: &[String]) -> anyhow::Result<corrmoe_config::EvalConfig> {
+pub(crate) fn eval_settings(
+    exp: &Experiment,
+    set: &[String],
+) -> anyhow::Result<corrmoe_config::EvalConfig> {
     if let Some(other) = set.iter().find(|s| !s.trim_start().starts_with("eval.")) {
         bail!(
-            "--set {other}: eval changes eval.* keys only (the model, its data and its training are \
-             the evaluated run's)"
+            "--set {other}: only eval.* keys can change here (the model, its data and its training \
+             are the trained run's)"
         );
     }
     if set.is_empty() {

@@ -23,6 +23,10 @@ pub struct ExportArgs {
     /// Store the tensors as f16: half the file, weights rounded (`eval` the result to see the cost).
     #[arg(long)]
     pub f16: bool,
+    /// Change an evaluation setting the file carries (`eval.*` keys only, repeatable), e.g. a
+    /// threshold chosen on held-out data: `eval`, `prune` and `match` use it.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
 pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
@@ -31,7 +35,11 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
         "--out {}: the file name must end in .safetensors (that is how prune recognises it)",
         args.out.display()
     );
-    let trained = load_trained(&args.model, args.best, &Device::flex())?;
+    let mut trained = load_trained(&args.model, args.best, &Device::flex())?;
+    if !args.set.is_empty() {
+        trained.experiment.eval = crate::commands::eval_settings(&trained.experiment, &args.set)?;
+        trained.config = trained.experiment.to_toml();
+    }
     let mut bytes = to_safetensors(&trained.model, &trained.config, trained.iteration)?;
     if args.f16 {
         bytes = to_f16(&bytes)?;
