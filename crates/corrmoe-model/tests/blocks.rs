@@ -617,37 +617,27 @@ fn rows_in_groups_give_the_same_norms_linear_maps_and_gradients() {
         Vec<f32>,
         Vec<f32>,
     );
-    let batch_norm = || -> Pair {
+    // two norms with the same parameters, one run as the CPU runs it, one in `g` groups
+    let norms = |one_group: &dyn Fn(&BatchNorm) -> Tensor<3>,
+                 in_groups: &dyn Fn(&BatchNorm) -> Tensor<3>|
+     -> Pair {
         let (one, many) = (norm(), norm());
-        let y1 = one.forward(x.clone());
-        let yg = many
-            .forward_in_groups(x.clone().reshape([g, b * l / g, c]))
-            .reshape([b, l, c]);
+        let (y1, yg) = (one_group(&one), in_groups(&many));
         let params = |bn: &BatchNorm| vec![bn.gamma.val(), bn.beta.val()];
-        (
-            y1,
-            yg,
-            params(&one),
-            params(&many),
-            running(&one),
-            running(&many),
-        )
+        let (p1, pg) = (params(&one), params(&many));
+        (y1, yg, p1, pg, running(&one), running(&many))
     };
-    let instance_norm = || -> Pair {
-        let (one, many) = (norm(), norm());
-        let y1 = one.forward_instance_normed(x.clone(), 1e-3);
-        let yg = many
-            .instance_normed_in_groups(x.clone().reshape([b, g, l / g, c]), 1e-3)
-            .reshape([b, l, c]);
-        let params = |bn: &BatchNorm| vec![bn.gamma.val(), bn.beta.val()];
-        (
-            y1,
-            yg,
-            params(&one),
-            params(&many),
-            running(&one),
-            running(&many),
-        )
+    let batch_norm = || {
+        norms(&|bn| bn.forward(x.clone()), &|bn| {
+            bn.forward_in_groups(x.clone().reshape([g, b * l / g, c]))
+                .reshape([b, l, c])
+        })
+    };
+    let instance_norm = || {
+        norms(&|bn| bn.forward_instance_normed(x.clone(), 1e-3), &|bn| {
+            bn.instance_normed_in_groups(x.clone().reshape([b, g, l / g, c]), 1e-3)
+                .reshape([b, l, c])
+        })
     };
     let linear_map = || -> Pair {
         let w = tensor1(random(15, c * c)).require_grad(); // a leaf of rank 1, as the bias
