@@ -240,6 +240,22 @@ fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
     );
     let text = failed(&run(args(&["--set", "eval.pose_threshold=-1"])));
     assert!(text.contains("eval.pose_threshold"), "{text}");
+    // the solver for E-hat has no parameters: another one gives another E-hat, so other y_hat
+    let hartley = tmp.path().join("hartley.json");
+    ok(&run(args(&[
+        "--set",
+        "model.eight_point=\"hartley\"",
+        "--json",
+        hartley.to_str().unwrap(),
+    ])));
+    let h: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&hartley).unwrap()).unwrap();
+    assert_ne!(h["precision"], v["precision"], "{h} against {v}");
+    let text = failed(&run(args(&["--set", "model.eight_point=\"fancy\""])));
+    assert!(
+        text.contains("eight_point") && text.contains("fancy"),
+        "{text}"
+    );
 }
 
 #[test]

@@ -704,4 +704,12 @@ fn training_starts_from_the_shipped_weights_when_asked() {
         "{text}"
     );
     assert!(!tmp.path().join("run/checkpoints").exists());
+
+    // another solver for E-hat is no other network: the weights are the same
+    let tmp = tempfile::tempdir().unwrap();
+    let text = ok(&fine_tune(tmp.path(), &["model.eight_point=\"hartley\""]));
+    assert!(
+        text.contains(&format!("(param digest {card_digest})")),
+        "{text}"
+    );
 }

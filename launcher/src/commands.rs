@@ -140,31 +140,32 @@ pub struct EvalArgs {
     /// its own seed derived from this one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Change an evaluation setting, `eval.*` keys only (repeatable), e.g. `--set
-    /// eval.pose_threshold=1e-4`; the rest of the configuration is the trained run's.
+    /// Change an evaluation setting, `eval.*` keys or `model.eight_point` (repeatable), e.g.
+    /// `--set eval.pose_threshold=1e-4`; the rest of the configuration is the trained run's.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }
 
-/// The `eval` section of `exp` with the `--set` overrides of `eval.*` keys applied (validated as
-/// the configuration they belong to).
-pub(crate) fn eval_settings(
-    exp: &Experiment,
-    set: &[String],
-) -> anyhow::Result<corrmoe_config::EvalConfig> {
-    if let Some(other) = set.iter().find(|s| !s.trim_start().starts_with("eval.")) {
+/// Keys a trained model's file may change: the evaluation settings, and the solver that turns
+/// the head's weights into E-hat (no parameter depends on either).
+const SETTINGS: [&str; 2] = ["eval.", "model.eight_point"];
+
+/// `exp` with the `--set` overrides of [`SETTINGS`] applied (validated as the configuration they
+/// belong to); any other key is refused, as the trained run's.
+pub(crate) fn settings(exp: &Experiment, set: &[String]) -> anyhow::Result<Experiment> {
+    let allowed = |s: &str| SETTINGS.iter().any(|k| s.trim_start().starts_with(k));
+    if let Some(other) = set.iter().find(|s| !allowed(s)) {
         bail!(
-            "--set {other}: only eval.* keys can change here (the model, its data and its training \
-             are the trained run's)"
+            "--set {other}: only eval.* keys and model.eight_point can change here (the model, \
+             its data and its training are the trained run's)"
         );
     }
     if set.is_empty() {
-        return Ok(exp.eval.clone());
+        return Ok(exp.clone());
     }
-    let resolved = corrmoe_config::Loader::default()
+    Ok(corrmoe_config::Loader::default()
         .set(set)
-        .load_str("the evaluated configuration", &exp.to_toml())?;
-    Ok(resolved.eval)
+        .load_str("the evaluated configuration", &exp.to_toml())?)
 }
 
 pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
@@ -173,7 +174,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             if name != "ransac" {
                 bail!("--baseline {name}: unknown baseline (known: ransac)");
             }
-            let cfg = eval_settings(&Experiment::default(), &args.set)?;
+            let cfg = settings(&Experiment::default(), &args.set)?.eval;
             let pairs = EvalPairs::new(Source::dump(&args.data, 8)?, 2)?;
             eval::evaluate(pairs, &cfg, None, |b| {
                 eval::ransac_baseline(b, &cfg, args.seed)
@@ -183,16 +184,18 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         (None, Some(model_path)) => {
             let dev = device(&args.device.parse::<DeviceSpec>()?)?;
             let trained = load_trained(model_path, args.best, &dev)?;
-            let exp = &trained.experiment;
-            let model = trained.model.valid();
+            let exp = settings(&trained.experiment, &args.set)?;
+            let model = trained
+                .model
+                .valid()
+                .with_eight_point(exp.model.eight_point);
             let pairs = EvalPairs::new(Source::dump(&args.data, min_points(&exp.model))?, 2)?;
             let label = match trained.iteration {
                 Some(it) => format!("corrmoe@{it}"),
                 None => format!("corrmoe:{}", trained.file.display()),
             };
             let ransac = args.ransac.then_some(args.seed);
-            let cfg = eval_settings(exp, &args.set)?;
-            eval::evaluate(pairs, &cfg, ransac, |b| predict(&model, b, &dev))?
+            eval::evaluate(pairs, &exp.eval, ransac, |b| predict(&model, b, &dev))?
                 .labelled(&label, &args.data)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),

@@ -23,8 +23,8 @@ pub struct ExportArgs {
     /// Store the tensors as f16: half the file, weights rounded (`eval` the result to see the cost).
     #[arg(long)]
     pub f16: bool,
-    /// Change an evaluation setting the file carries (`eval.*` keys only, repeatable), e.g. a
-    /// threshold chosen on held-out data: `eval`, `prune` and `match` use it.
+    /// Change a setting the file carries (`eval.*` keys or `model.eight_point`, repeatable), e.g.
+    /// a threshold chosen on held-out data: `eval`, `prune` and `match` use it.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }
@@ -37,7 +37,7 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
     );
     let mut trained = load_trained(&args.model, args.best, &Device::flex())?;
     if !args.set.is_empty() {
-        trained.experiment.eval = crate::commands::eval_settings(&trained.experiment, &args.set)?;
+        trained.experiment = crate::commands::settings(&trained.experiment, &args.set)?;
         trained.config = trained.experiment.to_toml();
     }
     let mut bytes = to_safetensors(&trained.model, &trained.config, trained.iteration)?;

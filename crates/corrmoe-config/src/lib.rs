@@ -18,9 +18,9 @@ pub use device::DeviceSpec;
 pub use error::ConfigError;
 pub use load::{ENV_PREFIX, Loader};
 pub use schema::{
-    DataConfig, DataSource, Dispatch, DistConfig, EvalConfig, Experiment, Gate, ModelConfig,
-    OutlierRatio, PmixConfig, RunConfig, SelectMetric, SweepConfig, SyntheticConfig, TrainConfig,
-    kept,
+    DataConfig, DataSource, Dispatch, DistConfig, EightPoint, EvalConfig, Experiment, Gate,
+    ModelConfig, OutlierRatio, PmixConfig, RunConfig, SelectMetric, SweepConfig, SyntheticConfig,
+    TrainConfig, kept,
 };
 pub use sweep::SweepMember;
 pub use validate::Split;

@@ -172,6 +172,21 @@ pub enum Dispatch {
     Dense,
 }
 
+/// How the weighted eight-point solver (spec §3) conditions its least-squares problem. The
+/// weights are the network's either way; the solver turns them into E-hat (and so `y_hat`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum EightPoint {
+    /// The peers' solver on the normalised camera coordinates as they are (spec §3.1).
+    #[default]
+    Plain,
+    /// Hartley's normalisation first: each view's points moved to their centroid and scaled to a
+    /// mean distance of sqrt(2), E solved there and mapped back. Narrow fields of view (long
+    /// focal lengths) leave the plain problem badly conditioned, so that noise in the weighted
+    /// points moves E far more than it should.
+    Hartley,
+}
+
 /// Network knobs (spec §2). A resume refuses any change here (see [`crate::model_diff`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -206,6 +221,7 @@ pub struct ModelConfig {
     pub prune_ratio: f64,
     /// FlowAttention epsilon.
     pub flow_eps: f64,
+    pub eight_point: EightPoint,
     /// LayerNorm epsilon.
     pub ln_eps: f64,
     pub pmix: PmixConfig,
@@ -236,6 +252,7 @@ impl Default for ModelConfig {
             router_div: 4,
             prune_ratio: 0.5,
             flow_eps: 1e-6,
+            eight_point: EightPoint::Plain,
             ln_eps: 1e-5,
             pmix: PmixConfig::default(),
         }

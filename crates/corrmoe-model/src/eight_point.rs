@@ -8,6 +8,7 @@
 
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
+use corrmoe_config::EightPoint;
 use nalgebra::{SMatrix, SVector, SymmetricEigen};
 
 type Mat9 = SMatrix<f64, 9, 9>;
@@ -75,30 +76,113 @@ fn smallest_eigenvector(a: &Mat9) -> (Vec9, Mat9) {
     (v0, sens)
 }
 
+/// A similarity of the image plane, `p' = scale (p - centre)`: the frame a view's points are
+/// solved in.
+#[derive(Clone, Copy)]
+struct Frame {
+    scale: f64,
+    centre: [f64; 2],
+}
+
+impl Frame {
+    /// Hartley's frame of `points`: centroid at the origin, mean distance sqrt(2).
+    fn hartley(points: impl Iterator<Item = [f64; 2]> + Clone) -> Frame {
+        let count = points.clone().count().max(1) as f64;
+        let sum = points
+            .clone()
+            .fold([0.0; 2], |s, p| [s[0] + p[0], s[1] + p[1]]);
+        let centre = sum.map(|v| v / count);
+        let spread = points
+            .map(|p| (p[0] - centre[0]).hypot(p[1] - centre[1]))
+            .sum::<f64>()
+            / count;
+        let scale = if spread > 1e-12 {
+            std::f64::consts::SQRT_2 / spread
+        } else {
+            1.0
+        };
+        Frame { scale, centre }
+    }
+
+    fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        [0, 1].map(|i| self.scale * (p[i] - self.centre[i]))
+    }
+
+    /// The homogeneous 3x3 matrix `T` of the map, row-major.
+    fn matrix(&self) -> [f64; 9] {
+        let (s, [cx, cy]) = (self.scale, self.centre);
+        [s, 0.0, -s * cx, 0.0, s, -s * cy, 0.0, 0.0, 1.0]
+    }
+}
+
 /// `E-hat: [B, 9]` (row-major, unit norm, arbitrary sign) from the pruned correspondences
-/// `x: [B, n, 4]` and the head's logits `w2: [B, n, 2]`; differentiable in `w2`.
-pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>) -> Tensor<2> {
+/// `x: [B, n, 4]` and the head's logits `w2: [B, n, 2]`; differentiable in `w2`. With
+/// [`EightPoint::Hartley`] each sample's two views are solved in their Hartley frames `T1, T2`
+/// (fixed by the points alone, so the gradient stays exact) and `E = T2^T E' T1`.
+pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> Tensor<2> {
     let [b, n, _] = x.dims();
     let device = w2.device();
     let w = solver_weights(w2);
-    let design = design_matrix(x.clone().detach());
-    let a = (design.clone() * w.clone().unsqueeze_dim(2))
+
+    // One read-back (a device sync) for the points and their weights: rows `[x1, y1, x2, y2, w]`.
+    let host: Vec<f32> = Tensor::cat(
+        vec![x.clone().detach(), w.clone().detach().unsqueeze_dim(2)],
+        2,
+    )
+    .into_data()
+    .convert::<f32>()
+    .try_into_vec()
+    .expect("f32 coordinates and weights");
+    let rows = |s: usize| {
+        host[s * n * 5..(s + 1) * n * 5]
+            .as_chunks::<5>()
+            .0
+            .iter()
+            .map(|p| p.map(f64::from))
+    };
+    let frames: Option<Vec<[Frame; 2]>> = (solver == EightPoint::Hartley).then(|| {
+        (0..b)
+            .map(|s| {
+                let view = |i: usize| rows(s).map(move |p| [p[i], p[i + 1]]);
+                [Frame::hartley(view(0)), Frame::hartley(view(2))]
+            })
+            .collect()
+    });
+    let per_sample = |f: &dyn Fn(&[Frame; 2]) -> [f64; 4]| -> Tensor<3> {
+        let values: Vec<f32> = frames
+            .iter()
+            .flatten()
+            .flat_map(|t| f(t).map(|v| v as f32))
+            .collect();
+        Tensor::from_data(TensorData::new(values, [b, 1, 4]), &device)
+    };
+    let x = match &frames {
+        None => x.detach(),
+        Some(_) => {
+            let scale = per_sample(&|[t1, t2]| [t1.scale, t1.scale, t2.scale, t2.scale]);
+            let shift = per_sample(&|[t1, t2]| {
+                let (o1, o2) = (t1.apply([0.0; 2]), t2.apply([0.0; 2]));
+                [o1[0], o1[1], o2[0], o2[1]]
+            });
+            x.detach() * scale + shift
+        }
+    };
+    let design = design_matrix(x);
+    let a = (design.clone() * w.unsqueeze_dim(2))
         .swap_dims(1, 2)
         .matmul(design); // [B,9,9], tracked
 
-    // One read-back (a device sync) for the points and their weights: rows `[x1, y1, x2, y2, w]`.
-    let host: Vec<f32> = Tensor::cat(vec![x.detach(), w.clone().detach().unsqueeze_dim(2)], 2)
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec()
-        .expect("f32 coordinates and weights");
     let mut v0s = Vec::with_capacity(b * 9);
     let mut sens = Vec::with_capacity(b * 81);
     for s in 0..b {
         let mut a64 = Mat9::zeros();
-        for p in host[s * n * 5..(s + 1) * n * 5].chunks_exact(5) {
-            let row = Vec9::from(design_row([p[0], p[1], p[2], p[3]].map(f64::from)));
-            a64 += row * row.transpose() * f64::from(p[4]);
+        for p in rows(s) {
+            let (p1, p2) = match &frames {
+                None => ([p[0], p[1]], [p[2], p[3]]),
+                Some(f) => (f[s][0].apply([p[0], p[1]]), f[s][1].apply([p[2], p[3]])),
+            };
+            let row = Vec9::from(design_row([p1[0], p1[1], p2[0], p2[1]]));
+            a64 += row * row.transpose() * p[4];
         }
         let (v0, m) = smallest_eigenvector(&a64);
         v0s.extend(v0.iter().map(|&v| v as f32));
@@ -109,7 +193,30 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>) -> Tensor<2> {
     let sens = Tensor::<3>::from_data(TensorData::new(sens, [b, 9, 9]), &device);
     let delta = a.clone() - a.detach();
     let e = v0.clone() + sens.matmul(delta.matmul(v0)); // value v0, gradient of eigh
-    let e: Tensor<2> = e.reshape([b, 9]);
+    let e: Tensor<2> = match &frames {
+        None => e.reshape([b, 9]),
+        Some(frames) => {
+            // back from the frames: x2~^T E' x1~ = x2^T (T2^T E' T1) x1
+            let matrices = |view: usize, transpose: bool| {
+                let values: Vec<f32> = frames
+                    .iter()
+                    .flat_map(|t| {
+                        let m = t[view].matrix();
+                        (0..9).map(move |k| {
+                            let k = if transpose { (k % 3) * 3 + k / 3 } else { k };
+                            m[k] as f32
+                        })
+                    })
+                    .collect();
+                Tensor::<3>::from_data(TensorData::new(values, [b, 3, 3]), &device)
+            };
+            let e: Tensor<3> = e.reshape([b, 3, 3]);
+            matrices(1, true)
+                .matmul(e)
+                .matmul(matrices(0, false))
+                .reshape([b, 9])
+        }
+    };
     e.clone() / (e.powi_scalar(2).sum_dim(1).sqrt())
 }
 

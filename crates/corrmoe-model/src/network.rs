@@ -8,13 +8,16 @@ use burn::tensor::activation::{relu, tanh};
 use crate::eight_point::{episym, weighted_eight_point};
 use crate::pmix::{PmixNoise, SITES_PER_STAGE};
 use crate::stage::PruningStage;
-use corrmoe_config::ModelConfig;
+use corrmoe_config::{EightPoint, ModelConfig};
 
 #[derive(Module, Debug)]
 pub struct CorrMoe {
     pub stage1: PruningStage,
     pub stage2: PruningStage,
     pub prune_ratio: f64,
+    /// The solver that turns the head's weights into E-hat (a setting, not a parameter).
+    #[module(skip)]
+    pub eight_point: EightPoint,
 }
 
 /// Everything the losses and metrics need from one forward pass.
@@ -109,6 +112,7 @@ impl CorrMoe {
             stage1: PruningStage::new(cfg, 4, cfg.k[0], false, device),
             stage2: PruningStage::new(cfg, 6, cfg.k[1], true, device),
             prune_ratio: cfg.prune_ratio,
+            eight_point: cfg.eight_point,
         };
         model.visit(&mut Materialise);
         model
@@ -149,6 +153,12 @@ impl CorrMoe {
         self.map(&mut Off)
     }
 
+    /// The same network with another solver for E-hat (the weights do not depend on it).
+    pub fn with_eight_point(mut self, solver: EightPoint) -> Self {
+        self.eight_point = solver;
+        self
+    }
+
     /// Points kept by one pruning step of `n` points (`floor(n * ratio)`, as the peers).
     pub fn kept(&self, n: usize) -> usize {
         corrmoe_config::kept(n, self.prune_ratio)
@@ -175,7 +185,7 @@ impl CorrMoe {
         let idx2 = top_indices(s2.w1.clone(), n2);
         let x2 = gather_rows(x1, idx2.clone());
         let w2 = self.stage2.solver_logits(gather_rows(s2.h, idx2.clone()));
-        let e_hat = weighted_eight_point(x2, w2.clone());
+        let e_hat = weighted_eight_point(x2, w2.clone(), self.eight_point);
         let y_hat = episym(
             xs.clone().slice([0..b, 0..n, 0..2]),
             xs.slice([0..b, 0..n, 2..4]),

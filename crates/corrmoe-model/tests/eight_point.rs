@@ -1,11 +1,14 @@
-//! The weighted eight-point solver: exact recovery on noise-free inliers and a gradient that
-//! matches finite differences.
+//! The weighted eight-point solver, plain and in Hartley's frames: exact recovery on noise-free
+//! inliers and a gradient that matches finite differences.
 
 mod common;
 
 use burn::prelude::*;
 use common::*;
+use corrmoe_config::EightPoint;
 use corrmoe_model::eight_point::{episym, weighted_eight_point};
+
+const SOLVERS: [EightPoint; 2] = [EightPoint::Plain, EightPoint::Hartley];
 
 fn abs_cos(a: &[f32], e: &nalgebra::Matrix3<f64>) -> f64 {
     let en = e.norm();
@@ -18,13 +21,15 @@ fn recovers_e_exactly_from_noise_free_inliers() {
     let device = Device::flex();
     let n = 40;
     let data = two_view(11, 1, n, 1.0, 0.0);
-    let x = tensor3(&data.xs, [1, n, 4], &device);
-    let w2 = Tensor::<3>::zeros([1, n, 2], &device);
-    let e = values(weighted_eight_point(x, w2));
-    assert!(
-        1.0 - abs_cos(&e, &data.e) < 1e-6,
-        "E-hat differs from the ground truth"
-    );
+    for solver in SOLVERS {
+        let x = tensor3(&data.xs, [1, n, 4], &device);
+        let w2 = Tensor::<3>::zeros([1, n, 2], &device);
+        let e = values(weighted_eight_point(x, w2, solver));
+        assert!(
+            1.0 - abs_cos(&e, &data.e) < 1e-6,
+            "{solver:?}: E-hat differs from the ground truth"
+        );
+    }
 }
 
 #[test]
@@ -37,13 +42,23 @@ fn outliers_with_zero_weight_do_not_matter() {
     let w: Vec<f32> = (0..n)
         .flat_map(|i| if i < n / 2 { [8.0, 0.0] } else { [-8.0, -40.0] })
         .collect();
-    let e = values(weighted_eight_point(x, tensor3(&w, [1, n, 2], &device)));
-    assert!(1.0 - abs_cos(&e, &data.e) < 1e-5);
+    for solver in SOLVERS {
+        let e = values(weighted_eight_point(
+            x.clone(),
+            tensor3(&w, [1, n, 2], &device),
+            solver,
+        ));
+        assert!(1.0 - abs_cos(&e, &data.e) < 1e-5, "{solver:?}");
+    }
 }
 
 /// A sign-invariant loss of E-hat, so eigenvector sign flips between evaluations do not matter.
-fn loss(x: &[f32], w: &[f32], n: usize, device: &Device) -> Tensor<1> {
-    let e = weighted_eight_point(tensor3(x, [1, n, 4], device), tensor3(w, [1, n, 2], device));
+fn loss(x: &[f32], w: &[f32], n: usize, solver: EightPoint, device: &Device) -> Tensor<1> {
+    let e = weighted_eight_point(
+        tensor3(x, [1, n, 4], device),
+        tensor3(w, [1, n, 2], device),
+        solver,
+    );
     let c = tensor2(
         &[0.3, -0.2, 0.5, 0.1, 0.7, -0.4, 0.2, 0.6, 0.1],
         [1, 9],
@@ -75,6 +90,12 @@ fn loss(x: &[f32], w: &[f32], n: usize, device: &Device) -> Tensor<1> {
 
 #[test]
 fn gradient_matches_finite_differences() {
+    for solver in SOLVERS {
+        gradient_check(solver);
+    }
+}
+
+fn gradient_check(solver: EightPoint) {
     let n = 24;
     let data = two_view(13, 1, n, 0.7, 0.02);
     let mut w: Vec<f32> = (0..2 * n)
@@ -82,7 +103,7 @@ fn gradient_matches_finite_differences() {
         .collect();
     let ad = Device::flex().autodiff();
     let wt = tensor3(&w, [1, n, 2], &ad).require_grad();
-    let e = weighted_eight_point(tensor3(&data.xs, [1, n, 4], &ad), wt.clone());
+    let e = weighted_eight_point(tensor3(&data.xs, [1, n, 4], &ad), wt.clone(), solver);
     let c = tensor2(
         &[0.3, -0.2, 0.5, 0.1, 0.7, -0.4, 0.2, 0.6, 0.1],
         [1, 9],
@@ -99,19 +120,22 @@ fn gradient_matches_finite_differences() {
     let l = (e * c).sum_dim(1).powi_scalar(2).sum() + d.clamp_max(0.1).mean() * 10.0;
     let grad = values(wt.grad(&l.backward()).unwrap());
 
-    let plain = Device::flex();
+    let host = Device::flex();
     let h = 1e-2f32;
     let mut worst = 0.0f64;
     for i in 0..2 * n {
         let orig = w[i];
         w[i] = orig + h;
-        let up = values(loss(&data.xs, &w, n, &plain))[0] as f64;
+        let up = values(loss(&data.xs, &w, n, solver, &host))[0] as f64;
         w[i] = orig - h;
-        let down = values(loss(&data.xs, &w, n, &plain))[0] as f64;
+        let down = values(loss(&data.xs, &w, n, solver, &host))[0] as f64;
         w[i] = orig;
         let fd = (up - down) / (2.0 * h as f64);
         let err = (fd - grad[i] as f64).abs() / (1e-3 + fd.abs().max(grad[i].abs() as f64));
         worst = worst.max(err);
     }
-    assert!(worst < 0.05, "worst relative gradient error {worst}");
+    assert!(
+        worst < 0.05,
+        "{solver:?}: worst relative gradient error {worst}"
+    );
 }

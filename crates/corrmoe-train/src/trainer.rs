@@ -455,7 +455,10 @@ fn initial_weights(
     let context = || format!("train.init = {:?}", path.display().to_string());
     let device = device.clone().autodiff();
     let trained = load_trained(path, false, &device).with_context(context)?;
-    same_model(&trained.experiment, exp, &trained.file).with_context(context)?;
+    // The solver for E-hat has no parameters: a fine-tune may change it.
+    let mut saved = trained.experiment.clone();
+    saved.model.eight_point = exp.model.eight_point;
+    same_model(&saved, exp, &trained.file).with_context(context)?;
     // the experiment's network (its expert dispatch, which the file need not share), those weights
     let model = CorrMoe::new(&exp.model, &device).load_record(trained.model.into_record());
     if rank == 0 {

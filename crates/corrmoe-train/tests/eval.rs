@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use corrmoe_config::EvalConfig;
+use corrmoe_config::{EightPoint, EvalConfig};
 use corrmoe_data::{Batch, EvalPairs, Source, SyntheticParams, synthetic};
 use corrmoe_geometry::{Pose, RansacParams, essential_from_pose, estimate_pose, pose_error};
 use corrmoe_model::eight_point::weighted_eight_point;
@@ -152,7 +152,7 @@ fn gt_essential_gives_zero_pose_error_and_perfect_labels() {
 /// What the network's direct path makes of perfect weights: the model's own weighted eight-point
 /// solver, with weight only on the correspondences labelled `y < threshold`, then `Ê`'s
 /// distances for all N.
-fn weights_on_labels(b: &Batch, threshold: f64) -> anyhow::Result<Prediction> {
+fn weights_on_labels(b: &Batch, threshold: f64, solver: EightPoint) -> anyhow::Result<Prediction> {
     use burn::prelude::{Device, Tensor, TensorData};
     let device = Device::flex();
     let x = Tensor::<3>::from_data(TensorData::new(b.xs.clone(), [1, b.n, 4]), &device);
@@ -167,7 +167,7 @@ fn weights_on_labels(b: &Batch, threshold: f64) -> anyhow::Result<Prediction> {
             })
             .collect();
     let w2 = Tensor::<3>::from_data(TensorData::new(logits, [1, b.n, 2]), &device);
-    let e: Vec<f32> = weighted_eight_point(x, w2)
+    let e: Vec<f32> = weighted_eight_point(x, w2, solver)
         .into_data()
         .try_to_vec()
         .unwrap();
@@ -191,7 +191,10 @@ fn the_direct_path_with_the_true_labels_as_weights_recovers_the_pose() {
         };
         let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
         let pairs = EvalPairs::new(source, 2).unwrap();
-        let ev = evaluate(pairs, &cfg, None, |b| weights_on_labels(b, 1e-4)).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| {
+            weights_on_labels(b, 1e-4, EightPoint::Plain)
+        })
+        .unwrap();
         for p in &ev.per_pair {
             assert!(
                 p.direct.max() < 3.0,
@@ -395,19 +398,62 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
     // The spec's solver (no Hartley normalisation) on temple: weight on every labelled inlier
     // (y < 1e-4, up to ~10 px off its epipolar line at f = 1520) gives AUC@5 near 10; weight on
     // the most accurate ones only (y < 1e-6) beats OpenCV's RANSAC. So a trained head that
-    // weights by accuracy, as the essential loss teaches, can beat it too.
+    // weights by accuracy, as the essential loss teaches, can beat it too; Hartley's frames
+    // make the loose weights nearly as good.
     let data = fixture("temple_ring-sift-2000-test.hdf5");
     let cfg = EvalConfig::default();
-    let auc = |threshold: f64| {
+    let auc = |threshold: f64, solver| {
         let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
-        let ev = evaluate(pairs, &cfg, None, |b| weights_on_labels(b, threshold)).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| {
+            weights_on_labels(b, threshold, solver)
+        })
+        .unwrap();
         ev.direct.overall.auc
     };
-    let (loose, tight, opencv) = (auc(1e-4), auc(1e-6), opencv_all_auc());
-    println!("direct AUC: labels y < 1e-4 {loose:?}, y < 1e-6 {tight:?}, OpenCV {opencv:?}");
+    let (loose, tight) = (auc(1e-4, EightPoint::Plain), auc(1e-6, EightPoint::Plain));
+    let (loose_h, tight_h) = (
+        auc(1e-4, EightPoint::Hartley),
+        auc(1e-6, EightPoint::Hartley),
+    );
+    let opencv = opencv_all_auc();
+    println!(
+        "direct AUC, plain: labels y < 1e-4 {loose:?}, y < 1e-6 {tight:?}; Hartley: {loose_h:?}, \
+         {tight_h:?}; OpenCV {opencv:?}"
+    );
     assert!(
         tight[0] > opencv[0] + 10.0,
         "{tight:?} vs OpenCV {opencv:?}"
     );
     assert!(loose[0] < tight[0], "{loose:?} vs {tight:?}");
+    assert!(
+        loose_h[0] > loose[0] + 10.0,
+        "Hartley {loose_h:?} vs plain {loose:?}"
+    );
+}
+
+#[test]
+fn hartley_frames_keep_narrow_views_accurate_where_the_plain_solver_drifts() {
+    // Long focal lengths (2.2-2.6 image widths, the temple's telephoto view), 1 px noise, weight
+    // spread over every inlier: the plain problem is ill-conditioned, Hartley's is not.
+    let cfg = EvalConfig::default();
+    let auc = |solver| {
+        let params = SyntheticParams {
+            pairs: 24,
+            n: 1000,
+            outlier_ratio: [0.5, 0.5],
+            focal_ratio: [2.2, 2.6],
+            noise_px: 1.0,
+            seed: 31,
+        };
+        let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
+        let pairs = EvalPairs::new(source, 2).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| weights_on_labels(b, 1e-4, solver)).unwrap();
+        ev.direct.overall.auc
+    };
+    let (plain, hartley) = (auc(EightPoint::Plain), auc(EightPoint::Hartley));
+    println!("telephoto, direct AUC@5/10/20: plain {plain:?}, Hartley {hartley:?}");
+    assert!(
+        hartley[0] > plain[0] + 10.0,
+        "Hartley {hartley:?} vs plain {plain:?}"
+    );
 }
