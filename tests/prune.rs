@@ -514,6 +514,8 @@ struct Shipped {
     file: &'static str,
     inliers: u64,
     e_hat: [f64; 9],
+    /// Its direct pose (E-hat itself, no RANSAC) is close to the truth on this pair too.
+    direct_pose: bool,
 }
 
 const SHIPPED_MODELS: [Shipped; 2] = [
@@ -531,21 +533,23 @@ const SHIPPED_MODELS: [Shipped; 2] = [
             -0.03609488531947136,
             -0.00026090245228260756,
         ],
+        direct_pose: false,
     },
     Shipped {
         file: "models/corrmoe-compact-real.safetensors",
-        inliers: 988,
+        inliers: 1118,
         e_hat: [
-            -0.012865645810961723,
-            0.6857864260673523,
-            -0.0017402924131602049,
-            -0.7275235056877136,
-            0.008703812956809998,
-            -0.009099483489990234,
-            0.0031869392842054367,
-            0.008331049233675003,
-            -7.999828085303307e-05,
+            0.0027186034712940454,
+            0.08838978409767151,
+            0.7046216726303101,
+            0.0021208678372204304,
+            0.002200770890340209,
+            -0.0163711104542017,
+            -0.7038487195968628,
+            0.002810521051287651,
+            -0.0001806506043067202,
         ],
+        direct_pose: true,
     },
 ];
 /// The synthetic model, which the fine-tuning tests start from.
@@ -637,6 +641,10 @@ fn prunes_the_example_pair(shipped: &Shipped) {
     );
     let e = pose_error(&pose(&pair["ransac_pose"]).expect("a RANSAC pose"), &gt);
     assert!(e.rotation < 2.0 && e.translation < 5.0, "{e:?}");
+    if shipped.direct_pose {
+        let e = pose_error(&pose(&pair["pose"]).expect("a direct pose"), &gt);
+        assert!(e.rotation < 2.0 && e.translation < 5.0, "direct: {e:?}");
+    }
 }
 
 /// The shipped experiment started from the shipped weights (`train.init`), as a user fine-tunes
