@@ -181,9 +181,9 @@ pub enum EightPoint {
     #[default]
     Plain,
     /// Hartley's normalisation first: each view's points moved to their centroid and scaled to a
-    /// mean distance of sqrt(2), E solved there and mapped back. Narrow fields of view (long
-    /// focal lengths) leave the plain problem badly conditioned, so that noise in the weighted
-    /// points moves E far more than it should.
+    /// mean distance of sqrt(2), E solved there and mapped back. The plain problem's algebraic
+    /// residuals scale with the coordinates (the constant column is 1, the products are far
+    /// smaller), so the noise of the weighted points moves E more than it should.
     Hartley,
 }
 

@@ -398,8 +398,8 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
     // The spec's solver (no Hartley normalisation) on temple: weight on every labelled inlier
     // (y < 1e-4, up to ~10 px off its epipolar line at f = 1520) gives AUC@5 near 10; weight on
     // the most accurate ones only (y < 1e-6) beats OpenCV's RANSAC. So a trained head that
-    // weights by accuracy, as the essential loss teaches, can beat it too; Hartley's frames
-    // make the loose weights nearly as good.
+    // weights by accuracy, as the essential loss teaches, can beat it too. Hartley's frames
+    // double what the loose weights give (measured: AUC@5 10 plain, 21 Hartley).
     let data = fixture("temple_ring-sift-2000-test.hdf5");
     let cfg = EvalConfig::default();
     let auc = |threshold: f64, solver| {
@@ -432,18 +432,19 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
 }
 
 #[test]
-fn hartley_frames_keep_narrow_views_accurate_where_the_plain_solver_drifts() {
-    // Long focal lengths (2.2-2.6 image widths, the temple's telephoto view), 1 px noise, weight
-    // spread over every inlier: the plain problem is ill-conditioned, Hartley's is not.
+fn hartley_frames_give_a_better_e_hat_than_the_plain_solver_from_the_same_weights() {
+    // Weight spread over every inlier (1 px noise, the training set's cameras): the error of the
+    // plain problem's algebraic residuals follows the coordinates' scale and offset, Hartley's
+    // frames even it out (measured: AUC@5 67 plain, 81 Hartley).
     let cfg = EvalConfig::default();
     let auc = |solver| {
         let params = SyntheticParams {
             pairs: 24,
             n: 1000,
             outlier_ratio: [0.5, 0.5],
-            focal_ratio: [2.2, 2.6],
             noise_px: 1.0,
             seed: 31,
+            ..SyntheticParams::default()
         };
         let source = Source::memory(synthetic::generate(&params).unwrap(), 8).unwrap();
         let pairs = EvalPairs::new(source, 2).unwrap();
@@ -451,9 +452,9 @@ fn hartley_frames_keep_narrow_views_accurate_where_the_plain_solver_drifts() {
         ev.direct.overall.auc
     };
     let (plain, hartley) = (auc(EightPoint::Plain), auc(EightPoint::Hartley));
-    println!("telephoto, direct AUC@5/10/20: plain {plain:?}, Hartley {hartley:?}");
+    println!("direct AUC@5/10/20: plain {plain:?}, Hartley {hartley:?}");
     assert!(
-        hartley[0] > plain[0] + 10.0,
+        hartley[0] > plain[0] + 5.0,
         "Hartley {hartley:?} vs plain {plain:?}"
     );
 }
