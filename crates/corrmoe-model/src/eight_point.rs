@@ -148,23 +148,26 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> 
             })
             .collect()
     });
-    let per_sample = |f: &dyn Fn(&[Frame; 2]) -> [f64; 4]| -> Tensor<3> {
-        let values: Vec<f32> = frames
-            .iter()
-            .flatten()
-            .flat_map(|t| f(t).map(|v| v as f32))
-            .collect();
-        Tensor::from_data(TensorData::new(values, [b, 1, 4]), &device)
+    // The points in the solver's frames, `[x1, y1, x2, y2]` per correspondence.
+    let framed = |s: usize| {
+        let frames = frames.as_ref();
+        rows(s).map(move |p| match frames {
+            None => [p[0], p[1], p[2], p[3]],
+            Some(f) => {
+                let (p1, p2) = (f[s][0].apply([p[0], p[1]]), f[s][1].apply([p[2], p[3]]));
+                [p1[0], p1[1], p2[0], p2[1]]
+            }
+        })
     };
     let x = match &frames {
         None => x.detach(),
         Some(_) => {
-            let scale = per_sample(&|[t1, t2]| [t1.scale, t1.scale, t2.scale, t2.scale]);
-            let shift = per_sample(&|[t1, t2]| {
-                let (o1, o2) = (t1.apply([0.0; 2]), t2.apply([0.0; 2]));
-                [o1[0], o1[1], o2[0], o2[1]]
-            });
-            x.detach() * scale + shift
+            let values: Vec<f32> = (0..b)
+                .flat_map(framed)
+                .flatten()
+                .map(|v| v as f32)
+                .collect();
+            Tensor::from_data(TensorData::new(values, [b, n, 4]), &device)
         }
     };
     let design = design_matrix(x);
@@ -176,13 +179,9 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> 
     let mut sens = Vec::with_capacity(b * 81);
     for s in 0..b {
         let mut a64 = Mat9::zeros();
-        for p in rows(s) {
-            let (p1, p2) = match &frames {
-                None => ([p[0], p[1]], [p[2], p[3]]),
-                Some(f) => (f[s][0].apply([p[0], p[1]]), f[s][1].apply([p[2], p[3]])),
-            };
-            let row = Vec9::from(design_row([p1[0], p1[1], p2[0], p2[1]]));
-            a64 += row * row.transpose() * p[4];
+        for (p, w) in framed(s).zip(rows(s).map(|p| p[4])) {
+            let row = Vec9::from(design_row(p));
+            a64 += row * row.transpose() * w;
         }
         let (v0, m) = smallest_eigenvector(&a64);
         v0s.extend(v0.iter().map(|&v| v as f32));
