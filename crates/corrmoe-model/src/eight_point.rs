@@ -148,25 +148,23 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> 
             })
             .collect()
     });
-    // The points in the solver's frames, `[x1, y1, x2, y2]` per correspondence.
-    let framed = |s: usize| {
-        let frames = frames.as_ref();
-        rows(s).map(move |p| match frames {
-            None => [p[0], p[1], p[2], p[3]],
-            Some(f) => {
-                let (p1, p2) = (f[s][0].apply([p[0], p[1]]), f[s][1].apply([p[2], p[3]]));
-                [p1[0], p1[1], p2[0], p2[1]]
-            }
+    // The points in the solver's frames, `[x1, y1, x2, y2]` per correspondence, `[B * n]`.
+    let points: Vec<[f64; 4]> = (0..b)
+        .flat_map(|s| {
+            let frames = frames.as_ref();
+            rows(s).map(move |p| match frames {
+                None => [p[0], p[1], p[2], p[3]],
+                Some(f) => {
+                    let (p1, p2) = (f[s][0].apply([p[0], p[1]]), f[s][1].apply([p[2], p[3]]));
+                    [p1[0], p1[1], p2[0], p2[1]]
+                }
+            })
         })
-    };
+        .collect();
     let x = match &frames {
         None => x.detach(),
         Some(_) => {
-            let values: Vec<f32> = (0..b)
-                .flat_map(framed)
-                .flatten()
-                .map(|v| v as f32)
-                .collect();
+            let values: Vec<f32> = points.iter().flatten().map(|&v| v as f32).collect();
             Tensor::from_data(TensorData::new(values, [b, n, 4]), &device)
         }
     };
@@ -179,7 +177,7 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> 
     let mut sens = Vec::with_capacity(b * 81);
     for s in 0..b {
         let mut a64 = Mat9::zeros();
-        for (p, w) in framed(s).zip(rows(s).map(|p| p[4])) {
+        for (&p, w) in points[s * n..(s + 1) * n].iter().zip(rows(s).map(|p| p[4])) {
             let row = Vec9::from(design_row(p));
             a64 += row * row.transpose() * w;
         }
@@ -196,23 +194,18 @@ pub fn weighted_eight_point(x: Tensor<3>, w2: Tensor<3>, solver: EightPoint) -> 
         None => e.reshape([b, 9]),
         Some(frames) => {
             // back from the frames: x2~^T E' x1~ = x2^T (T2^T E' T1) x1
-            let matrices = |view: usize, transpose: bool| {
+            let matrices = |view: usize| {
                 let values: Vec<f32> = frames
                     .iter()
-                    .flat_map(|t| {
-                        let m = t[view].matrix();
-                        (0..9).map(move |k| {
-                            let k = if transpose { (k % 3) * 3 + k / 3 } else { k };
-                            m[k] as f32
-                        })
-                    })
+                    .flat_map(|t| t[view].matrix().map(|v| v as f32))
                     .collect();
                 Tensor::<3>::from_data(TensorData::new(values, [b, 3, 3]), &device)
             };
             let e: Tensor<3> = e.reshape([b, 3, 3]);
-            matrices(1, true)
+            matrices(1)
+                .swap_dims(1, 2)
                 .matmul(e)
-                .matmul(matrices(0, false))
+                .matmul(matrices(0))
                 .reshape([b, 9])
         }
     };
