@@ -256,6 +256,19 @@ fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
         text.contains("eight_point") && text.contains("fancy"),
         "{text}"
     );
+    // nor has the refinement of E-hat
+    let refined = tmp.path().join("refined.json");
+    ok(&run(args(&[
+        "--set",
+        "model.refine=\"sampson\"",
+        "--json",
+        refined.to_str().unwrap(),
+    ])));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&refined).unwrap()).unwrap();
+    assert_ne!(r["precision"], v["precision"], "{r} against {v}");
+    let text = failed(&run(args(&["--set", "model.refine=\"newton\""])));
+    assert!(text.contains("refine") && text.contains("newton"), "{text}");
 }
 
 #[test]

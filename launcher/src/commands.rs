@@ -140,15 +140,16 @@ pub struct EvalArgs {
     /// its own seed derived from this one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Change an evaluation setting, `eval.*` keys or `model.eight_point` (repeatable), e.g.
+    /// Change an evaluation setting, `eval.*` keys, `model.eight_point` or `model.refine`
+    /// (repeatable), e.g.
     /// `--set eval.pose_threshold=1e-4`; the rest of the configuration is the trained run's.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }
 
 /// Keys a trained model's file may change: the evaluation settings, and the solver that turns
-/// the head's weights into E-hat (no parameter depends on either).
-const SETTINGS: [&str; 2] = ["eval.", "model.eight_point"];
+/// the head's weights into E-hat (no parameter depends on them).
+const SETTINGS: [&str; 3] = ["eval.", "model.eight_point", "model.refine"];
 
 /// `exp` with the `--set` overrides of [`SETTINGS`] applied (validated as the configuration they
 /// belong to); any other key is refused, as the trained run's.
@@ -156,8 +157,8 @@ pub(crate) fn settings(exp: &Experiment, set: &[String]) -> anyhow::Result<Exper
     let allowed = |s: &str| SETTINGS.iter().any(|k| s.trim_start().starts_with(k));
     if let Some(other) = set.iter().find(|s| !allowed(s)) {
         bail!(
-            "--set {other}: only eval.* keys and model.eight_point can change here (the model, \
-             its data and its training are the trained run's)"
+            "--set {other}: only eval.* keys, model.eight_point and model.refine can change here \
+             (the model, its data and its training are the trained run's)"
         );
     }
     if set.is_empty() {
@@ -185,10 +186,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
             let dev = device(&args.device.parse::<DeviceSpec>()?)?;
             let trained = load_trained(model_path, args.best, &dev)?;
             let exp = settings(&trained.experiment, &args.set)?;
-            let model = trained
-                .model
-                .valid()
-                .with_eight_point(exp.model.eight_point);
+            let model = trained.model.valid().with_solver(&exp.model);
             let pairs = EvalPairs::new(Source::dump(&args.data, min_points(&exp.model))?, 2)?;
             let label = match trained.iteration {
                 Some(it) => format!("corrmoe@{it}"),

@@ -23,7 +23,8 @@ pub struct ExportArgs {
     /// Store the tensors as f16: half the file, weights rounded (`eval` the result to see the cost).
     #[arg(long)]
     pub f16: bool,
-    /// Change a setting the file carries (`eval.*` keys or `model.eight_point`, repeatable), e.g.
+    /// Change a setting the file carries (`eval.*` keys, `model.eight_point` or `model.refine`,
+    /// repeatable), e.g.
     /// a threshold chosen on held-out data: `eval`, `prune` and `match` use it.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,

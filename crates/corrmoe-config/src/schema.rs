@@ -187,6 +187,20 @@ pub enum EightPoint {
     Hartley,
 }
 
+/// What happens to the eight-point's E-hat at inference (evaluation, `prune`, `match`); training
+/// always differentiates the eight-point itself.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Refine {
+    /// E-hat is the eight-point's (spec §3).
+    #[default]
+    None,
+    /// Levenberg–Marquardt from the eight-point's E on the Sampson residuals of the kept points,
+    /// each weighted by the solver's weight, with a Cauchy loss: the algebraic fit's minimum is
+    /// not the geometric one, and a small weight on a far point still pulls a linear fit.
+    Sampson,
+}
+
 /// Network knobs (spec §2). A resume refuses any change here (see [`crate::model_diff`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -222,6 +236,7 @@ pub struct ModelConfig {
     /// FlowAttention epsilon.
     pub flow_eps: f64,
     pub eight_point: EightPoint,
+    pub refine: Refine,
     /// LayerNorm epsilon.
     pub ln_eps: f64,
     pub pmix: PmixConfig,
@@ -253,6 +268,7 @@ impl Default for ModelConfig {
             prune_ratio: 0.5,
             flow_eps: 1e-6,
             eight_point: EightPoint::Plain,
+            refine: Refine::None,
             ln_eps: 1e-5,
             pmix: PmixConfig::default(),
         }

@@ -12,6 +12,7 @@ pub mod metrics;
 mod poly;
 pub mod pose;
 pub mod ransac;
+pub mod refine;
 pub mod solvers;
 
 pub use correction::{CorrectedPoints, correct_matches, virtual_points};
@@ -27,4 +28,5 @@ pub use pose::{
     recover_pose_with_threshold, rotation_error_deg, translation_error_deg, triangulate,
 };
 pub use ransac::{EssentialEstimate, RansacParams, estimate_essential, estimate_pose};
+pub use refine::refine_essential;
 pub use solvers::{essential_eight_point, essential_five_point, project_to_essential};

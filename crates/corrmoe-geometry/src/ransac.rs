@@ -6,17 +6,17 @@
 //! count on a prefix is far below the best model's rate is dropped early). Each new best model is
 //! locally optimised (Sampson-reweighted eight-point fits on its inliers with a shrinking
 //! threshold), and the final model is polished by Levenberg–Marquardt on the Sampson residuals of
-//! its inliers over the 5-DoF essential manifold.
+//! its inliers over the 5-DoF essential manifold ([`crate::refine`]).
 
-use nalgebra::{Matrix3, Matrix5, Rotation3, Vector3, Vector5};
+use nalgebra::Matrix3;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::GeometryError;
-use crate::essential::{decompose_essential, essential_from_pose};
 use crate::pose::{RecoveredPose, recover_pose};
+use crate::refine::refine_essential;
 use crate::solvers::{essential_eight_point, essential_five_point};
 
 /// Parameters of [`estimate_essential`]. Defaults follow the CLNet evaluation call (spec §6.3b).
@@ -269,127 +269,15 @@ fn local_optimize(data: &Data, e0: Matrix3<f64>, s0: Score) -> (Matrix3<f64>, Sc
     best
 }
 
-/// Levenberg–Marquardt on the signed Sampson residuals of the inliers with a Cauchy loss,
-/// `E = [t]x R` with `R ← R·exp([ω]x)` and `t` moved on the unit sphere (5 parameters, numeric
-/// Jacobian). The loss scale comes from the residuals' median absolute value (95 %-efficient
-/// Cauchy constant), so stray outliers that happen to fall inside the threshold barely pull.
+/// The final polish: [`refine_essential`] on the inliers with unit weights and the Cauchy loss,
+/// so stray outliers that happen to fall inside the threshold barely pull.
 fn polish(data: &Data, e: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     let pts: Vec<[f64; 4]> = (0..data.p.len())
         .filter(|&k| data.is_inlier(e, k))
         .map(|k| data.p[k])
         .collect();
-    if pts.len() < 6 {
-        return None;
-    }
-    let (mut r, mut t) = decompose_essential(e)[0];
-    let residuals = |r: &Matrix3<f64>, t: &Vector3<f64>, out: &mut Vec<f64>| {
-        let e = essential_from_pose(r, t);
-        out.clear();
-        out.extend(pts.iter().map(|q| {
-            let [x1, y1, x2, y2] = *q;
-            let ex = e * Vector3::new(x1, y1, 1.0);
-            let etx = e.tr_mul(&Vector3::new(x2, y2, 1.0));
-            let den = ex.x * ex.x + ex.y * ex.y + etx.x * etx.x + etx.y * etx.y;
-            Vector3::new(x2, y2, 1.0).dot(&ex) / den.max(1e-300).sqrt()
-        }));
-    };
-    let apply = |r: &Matrix3<f64>, t: &Vector3<f64>, d: &Vector5<f64>| {
-        let (b1, b2) = tangent_basis(t);
-        let r2 = r * Rotation3::new(Vector3::new(d[0], d[1], d[2])).matrix();
-        let t2 = (t + b1 * d[3] + b2 * d[4]).normalize();
-        (r2, t2)
-    };
-    let mut res = Vec::with_capacity(pts.len());
-    let mut tmp = Vec::with_capacity(pts.len());
-    let mut plus = Vec::with_capacity(pts.len());
-    residuals(&r, &t, &mut res);
-    let mut jac = vec![[0.0f64; 5]; pts.len()];
     let floor = 1e-3 * data.thr2.sqrt();
-    let mut last_scale = f64::INFINITY;
-    // Rounds of LM at a fixed loss scale, the scale re-estimated in between: a scale taken
-    // from a biased start stays too wide to suppress the stray outliers.
-    for _round in 0..4 {
-        let mut abs: Vec<f64> = res.iter().map(|v| v.abs()).collect();
-        let mid = abs.len() / 2;
-        let median = *abs.select_nth_unstable_by(mid, f64::total_cmp).1;
-        let scale = (2.385 * 1.4826 * median).max(floor);
-        if scale > 0.5 * last_scale {
-            break;
-        }
-        last_scale = scale;
-        let s2 = scale * scale;
-        let loss = |res: &[f64]| res.iter().map(|v| (1.0 + v * v / s2).ln()).sum::<f64>();
-        let mut cost = loss(&res);
-        let mut lambda = 1e-3;
-        for _ in 0..10 {
-            // Numeric Jacobian (central differences).
-            let h = 1e-7;
-            for k in 0..5 {
-                let mut d = Vector5::zeros();
-                d[k] = h;
-                let (rp, tp) = apply(&r, &t, &d);
-                residuals(&rp, &tp, &mut plus);
-                d[k] = -h;
-                let (rm, tm) = apply(&r, &t, &d);
-                residuals(&rm, &tm, &mut tmp);
-                for (row, (p, m)) in jac.iter_mut().zip(plus.iter().zip(&tmp)) {
-                    row[k] = (p - m) / (2.0 * h);
-                }
-            }
-            // IRLS weights of the Cauchy loss.
-            let mut jtj = Matrix5::<f64>::zeros();
-            let mut jtr = Vector5::<f64>::zeros();
-            for (row, &ri) in jac.iter().zip(&res) {
-                let w = 1.0 / (1.0 + ri * ri / s2);
-                let j = Vector5::from(*row);
-                jtj.syger(w, &j, &j, 1.0);
-                jtr += j * (w * ri);
-            }
-            let mut accepted = false;
-            for _ in 0..5 {
-                let mut a = jtj;
-                for k in 0..5 {
-                    a[(k, k)] *= 1.0 + lambda;
-                    a[(k, k)] += 1e-18;
-                }
-                let Some(step) = a.cholesky().map(|c| c.solve(&(-jtr))) else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let (rn, tn) = apply(&r, &t, &step);
-                residuals(&rn, &tn, &mut tmp);
-                let c = loss(&tmp);
-                if c < cost {
-                    let rel = (cost - c) / cost.max(1e-300);
-                    r = rn;
-                    t = tn;
-                    cost = c;
-                    std::mem::swap(&mut res, &mut tmp);
-                    lambda = (lambda * 0.1).max(1e-9);
-                    accepted = rel > 1e-12;
-                    break;
-                }
-                lambda *= 10.0;
-            }
-            if !accepted {
-                break;
-            }
-        }
-    }
-    let e = essential_from_pose(&r, &t);
-    Some(e / e.norm())
-}
-
-/// Two unit vectors orthogonal to `t` and to each other.
-fn tangent_basis(t: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let a = if t.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let b1 = t.cross(&a).normalize();
-    let b2 = t.cross(&b1).normalize();
-    (b1, b2)
+    refine_essential(e, &pts, &vec![1.0; pts.len()], floor)
 }
 
 /// The full classical pipeline (spec §6.3b): [`estimate_essential`], then [`recover_pose`]

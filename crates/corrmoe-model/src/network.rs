@@ -8,7 +8,7 @@ use burn::tensor::activation::{relu, tanh};
 use crate::eight_point::{episym, weighted_eight_point};
 use crate::pmix::{PmixNoise, SITES_PER_STAGE};
 use crate::stage::PruningStage;
-use corrmoe_config::{EightPoint, ModelConfig};
+use corrmoe_config::{EightPoint, ModelConfig, Refine};
 
 #[derive(Module, Debug)]
 pub struct CorrMoe {
@@ -18,6 +18,9 @@ pub struct CorrMoe {
     /// The solver that turns the head's weights into E-hat (a setting, not a parameter).
     #[module(skip)]
     pub eight_point: EightPoint,
+    /// What inference does to E-hat afterwards (`predict` applies it; a setting too).
+    #[module(skip)]
+    pub refine: Refine,
 }
 
 /// Everything the losses and metrics need from one forward pass.
@@ -113,6 +116,7 @@ impl CorrMoe {
             stage2: PruningStage::new(cfg, 6, cfg.k[1], true, device),
             prune_ratio: cfg.prune_ratio,
             eight_point: cfg.eight_point,
+            refine: cfg.refine,
         };
         model.visit(&mut Materialise);
         model
@@ -153,9 +157,11 @@ impl CorrMoe {
         self.map(&mut Off)
     }
 
-    /// The same network with another solver for E-hat (the weights do not depend on it).
-    pub fn with_eight_point(mut self, solver: EightPoint) -> Self {
-        self.eight_point = solver;
+    /// The same network with `cfg`'s solver settings for E-hat (`eight_point`, `refine`): the
+    /// weights do not depend on them.
+    pub fn with_solver(mut self, cfg: &ModelConfig) -> Self {
+        self.eight_point = cfg.eight_point;
+        self.refine = cfg.refine;
         self
     }
 

@@ -3,12 +3,19 @@
 //! share [`predict_pairs`], so they cannot disagree.
 
 use burn::prelude::*;
+use corrmoe_config::Refine;
 use corrmoe_data::Batch;
+use corrmoe_geometry::{refine_essential, sym_epipolar_distance};
 use corrmoe_model::eight_point::solver_weights;
 use corrmoe_model::{CorrMoe, PmixNoise};
+use nalgebra::Matrix3;
 
 use crate::device::to_host;
-use crate::eval::Prediction;
+use crate::eval::{Prediction, split_points};
+
+/// The Cauchy loss scale's floor of [`Refine::Sampson`], in calibrated coordinates (well below
+/// any keypoint's localisation error; it only keeps the scale finite on exact data).
+const REFINE_FLOOR: f64 = 1e-7;
 
 fn host_int(t: Tensor<2, Int>) -> anyhow::Result<Vec<i64>> {
     t.into_data()
@@ -35,6 +42,7 @@ pub fn predict_pairs(
     n: usize,
     device: &Device,
 ) -> anyhow::Result<Vec<PairPrediction>> {
+    let host = (model.refine != Refine::None).then(|| xs.clone());
     let xs = Tensor::<3>::from_data(TensorData::new(xs, [b, n, 4]), device);
     let out = model.forward(xs, None, &PmixNoise::off());
     let [idx1, idx2] = out.kept;
@@ -56,15 +64,50 @@ pub fn predict_pairs(
             {
                 weights[k as usize] = w;
             }
+            let mut prediction = Prediction {
+                e_hat,
+                y_hat: y[n * i..n * (i + 1)].to_vec(),
+            };
+            if let Some(xs) = &host {
+                prediction = refine(prediction, &xs[4 * n * i..4 * n * (i + 1)], &weights);
+            }
             PairPrediction {
-                prediction: Prediction {
-                    e_hat,
-                    y_hat: y[n * i..n * (i + 1)].to_vec(),
-                },
+                prediction,
                 weights,
             }
         })
         .collect())
+}
+
+/// [`Refine::Sampson`]: E-hat moved by LM on the Sampson residuals of `xs` (`[n, 4]` flattened),
+/// each weighted by `weights` (the solver's), and the distances of all `xs` recomputed under it.
+/// A failed refinement leaves the prediction as it was.
+pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction {
+    let (p1, p2) = split_points(xs);
+    let pts: Vec<[f64; 4]> = p1
+        .iter()
+        .zip(&p2)
+        .map(|(a, b)| [a[0], a[1], b[0], b[1]])
+        .collect();
+    let w: Vec<f64> = weights.iter().map(|&v| f64::from(v)).collect();
+    let e0 = prediction.essential();
+    if !(e0.iter().all(|v| v.is_finite()) && e0.norm() > 0.0) {
+        return prediction;
+    }
+    let Some(e) = refine_essential(&e0, &pts, &w, REFINE_FLOOR)
+        .filter(|e: &Matrix3<f64>| e.iter().all(|v| v.is_finite()))
+    else {
+        return prediction;
+    };
+    let y_hat = p1
+        .iter()
+        .zip(&p2)
+        .map(|(a, b)| sym_epipolar_distance(&e, *a, *b) as f32)
+        .collect();
+    Prediction {
+        e_hat: std::array::from_fn(|k| e[(k / 3, k % 3)]),
+        y_hat,
+    }
 }
 
 /// One pair (a batch of one): what `eval` scores.

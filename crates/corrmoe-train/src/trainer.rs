@@ -458,6 +458,7 @@ fn initial_weights(
     // The solver for E-hat has no parameters: a fine-tune may change it.
     let mut saved = trained.experiment.clone();
     saved.model.eight_point = exp.model.eight_point;
+    saved.model.refine = exp.model.refine;
     same_model(&saved, exp, &trained.file).with_context(context)?;
     // the experiment's network (its expert dispatch, which the file need not share), those weights
     let model = CorrMoe::new(&exp.model, &device).load_record(trained.model.into_record());

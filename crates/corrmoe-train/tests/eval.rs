@@ -9,6 +9,7 @@ use corrmoe_data::{Batch, EvalPairs, Source, SyntheticParams, synthetic};
 use corrmoe_geometry::{Pose, RansacParams, essential_from_pose, estimate_pose, pose_error};
 use corrmoe_model::eight_point::weighted_eight_point;
 use corrmoe_train::eval::{Evaluation, Prediction, evaluate, ransac_baseline};
+use corrmoe_train::predict::refine;
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
@@ -428,6 +429,34 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
     assert!(
         loose_h[0] > loose[0] + 10.0,
         "Hartley {loose_h:?} vs plain {loose:?}"
+    );
+}
+
+#[test]
+fn the_sampson_refinement_turns_loose_weights_into_an_accurate_pose() {
+    // Weight on every labelled inlier of temple (y < 1e-4, up to ~10 px off its line): the linear
+    // fit stays near AUC@5 21 (Hartley); LM on the weighted Sampson residuals with the Cauchy
+    // loss, from that fit, lets the accurate matches decide and beats OpenCV's RANSAC.
+    let data = fixture("temple_ring-sift-2000-test.hdf5");
+    let cfg = EvalConfig::default();
+    let auc = |refined: bool| {
+        let pairs = EvalPairs::new(Source::dump(&data, 5).unwrap(), 2).unwrap();
+        let ev = evaluate(pairs, &cfg, None, |b| {
+            let linear = weights_on_labels(b, 1e-4, EightPoint::Hartley)?;
+            if !refined {
+                return Ok(linear);
+            }
+            let weights: Vec<f32> = b.ys.iter().map(|&y| f32::from(y < 1e-4)).collect();
+            Ok(refine(linear, &b.xs, &weights))
+        })
+        .unwrap();
+        ev.direct.overall.auc
+    };
+    let (linear, refined, opencv) = (auc(false), auc(true), opencv_all_auc());
+    println!("direct AUC: linear {linear:?}, refined {refined:?}; OpenCV {opencv:?}");
+    assert!(
+        refined[0] > linear[0] + 10.0 && refined[0] > opencv[0],
+        "refined {refined:?} vs linear {linear:?}, OpenCV {opencv:?}"
     );
 }
 
