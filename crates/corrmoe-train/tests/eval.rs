@@ -436,7 +436,8 @@ fn on_real_pairs_the_direct_path_beats_opencv_once_the_weights_pick_the_accurate
 fn the_sampson_refinement_turns_loose_weights_into_an_accurate_pose() {
     // Weight on every labelled inlier of temple (y < 1e-4, up to ~10 px off its line): the linear
     // fit stays near AUC@5 21 (Hartley); LM on the weighted Sampson residuals with the Cauchy
-    // loss, from that fit, lets the accurate matches decide and beats OpenCV's RANSAC.
+    // loss, from that fit, lets the accurate matches decide and beats OpenCV's RANSAC (measured:
+    // AUC@5 21 -> 61, OpenCV 27).
     let data = fixture("temple_ring-sift-2000-test.hdf5");
     let cfg = EvalConfig::default();
     let auc = |refined: bool| {
