@@ -240,35 +240,27 @@ fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
     );
     let text = failed(&run(args(&["--set", "eval.pose_threshold=-1"])));
     assert!(text.contains("eval.pose_threshold"), "{text}");
-    // the solver for E-hat has no parameters: another one gives another E-hat, so other y_hat
-    let hartley = tmp.path().join("hartley.json");
-    ok(&run(args(&[
-        "--set",
-        "model.eight_point=\"hartley\"",
-        "--json",
-        hartley.to_str().unwrap(),
-    ])));
-    let h: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&hartley).unwrap()).unwrap();
-    assert_ne!(h["precision"], v["precision"], "{h} against {v}");
-    let text = failed(&run(args(&["--set", "model.eight_point=\"fancy\""])));
-    assert!(
-        text.contains("eight_point") && text.contains("fancy"),
-        "{text}"
-    );
-    // nor has the refinement of E-hat
-    let refined = tmp.path().join("refined.json");
-    ok(&run(args(&[
-        "--set",
-        "model.refine=\"sampson\"",
-        "--json",
-        refined.to_str().unwrap(),
-    ])));
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&refined).unwrap()).unwrap();
-    assert_ne!(r["precision"], v["precision"], "{r} against {v}");
-    let text = failed(&run(args(&["--set", "model.refine=\"newton\""])));
-    assert!(text.contains("refine") && text.contains("newton"), "{text}");
+    // the solver for E-hat and its refinement have no parameters: another one gives another
+    // E-hat, so other y_hat; an unknown one is named
+    for (key, other, unknown) in [
+        ("model.eight_point", "hartley", "fancy"),
+        ("model.refine", "sampson", "newton"),
+    ] {
+        let json = tmp.path().join(format!("{other}.json"));
+        let set = format!("{key}=\"{other}\"");
+        ok(&run(args(&[
+            "--set",
+            &set,
+            "--json",
+            json.to_str().unwrap(),
+        ])));
+        let h: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        assert_ne!(h["precision"], v["precision"], "{key}: {h} against {v}");
+        let text = failed(&run(args(&["--set", &format!("{key}=\"{unknown}\"")])));
+        let leaf = key.rsplit('.').next().unwrap();
+        assert!(text.contains(leaf) && text.contains(unknown), "{text}");
+    }
 }
 
 #[test]

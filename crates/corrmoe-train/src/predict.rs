@@ -84,12 +84,14 @@ pub fn predict_pairs(
 /// A failed refinement leaves the prediction as it was.
 pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction {
     let (p1, p2) = split_points(xs);
-    let pts: Vec<[f64; 4]> = p1
+    // the matches the solver weighs (the pruned ones carry weight 0)
+    let (pts, w): (Vec<[f64; 4]>, Vec<f64>) = p1
         .iter()
         .zip(&p2)
-        .map(|(a, b)| [a[0], a[1], b[0], b[1]])
-        .collect();
-    let w: Vec<f64> = weights.iter().map(|&v| f64::from(v)).collect();
+        .zip(weights)
+        .filter(|(_, w)| **w > 0.0)
+        .map(|((a, b), w)| ([a[0], a[1], b[0], b[1]], f64::from(*w)))
+        .unzip();
     let e0 = prediction.essential();
     if !(e0.iter().all(|v| v.is_finite()) && e0.norm() > 0.0) {
         return prediction;
