@@ -42,9 +42,14 @@ impl Prediction {
     /// what a network's head produces, and what a classical method is turned into.
     pub fn from_essential(batch: &Batch, e: &Matrix3<f64>) -> Result<Self> {
         let (p1, p2) = points(batch)?;
+        Ok(Self::on_points(&p1, &p2, e))
+    }
+
+    /// `Ê` and the symmetric epipolar distance of every correspondence `(p1[i], p2[i])` under it.
+    pub fn on_points(p1: &[[f64; 2]], p2: &[[f64; 2]], e: &Matrix3<f64>) -> Self {
         let y_hat = p1
             .iter()
-            .zip(&p2)
+            .zip(p2)
             .map(|(a, b)| sym_epipolar_distance(e, *a, *b) as f32)
             .collect();
         let mut e_hat = [0.0; 9];
@@ -53,7 +58,7 @@ impl Prediction {
                 e_hat[3 * i + j] = e[(i, j)];
             }
         }
-        Ok(Self { e_hat, y_hat })
+        Self { e_hat, y_hat }
     }
 
     /// `e_hat` as a matrix.

@@ -5,10 +5,9 @@
 use burn::prelude::*;
 use corrmoe_config::Refine;
 use corrmoe_data::Batch;
-use corrmoe_geometry::{refine_essential, sym_epipolar_distance};
+use corrmoe_geometry::refine_essential;
 use corrmoe_model::eight_point::solver_weights;
 use corrmoe_model::{CorrMoe, PmixNoise};
-use nalgebra::Matrix3;
 
 use crate::device::to_host;
 use crate::eval::{Prediction, split_points};
@@ -96,19 +95,9 @@ pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction
     if !(e0.iter().all(|v| v.is_finite()) && e0.norm() > 0.0) {
         return prediction;
     }
-    let Some(e) = refine_essential(&e0, &pts, &w, REFINE_FLOOR)
-        .filter(|e: &Matrix3<f64>| e.iter().all(|v| v.is_finite()))
-    else {
-        return prediction;
-    };
-    let y_hat = p1
-        .iter()
-        .zip(&p2)
-        .map(|(a, b)| sym_epipolar_distance(&e, *a, *b) as f32)
-        .collect();
-    Prediction {
-        e_hat: std::array::from_fn(|k| e[(k / 3, k % 3)]),
-        y_hat,
+    match refine_essential(&e0, &pts, &w, REFINE_FLOOR) {
+        Some(e) if e.iter().all(|v| v.is_finite()) => Prediction::on_points(&p1, &p2, &e),
+        _ => prediction,
     }
 }
 
