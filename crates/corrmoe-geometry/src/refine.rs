@@ -14,7 +14,8 @@ use crate::essential::{decompose_essential, essential_from_pose};
 /// loss whose scale `s` comes from the weighted median of `|r|` (95 %-efficient constant), never
 /// below `floor`, re-estimated between rounds; points far above the bulk barely pull, whatever
 /// their weight. `E = [t]x R` with `R ← R·exp([ω]x)` and `t` moved on the unit sphere (numeric
-/// Jacobian). Returns E with unit Frobenius norm, or `None` with fewer than six weighted points.
+/// Jacobian). Returns E with unit Frobenius norm, or `None` with fewer than six weighted points,
+/// an `e` that is zero or not finite, or a result that is not finite.
 pub fn refine_essential(
     e: &Matrix3<f64>,
     pts: &[[f64; 4]],
@@ -22,7 +23,9 @@ pub fn refine_essential(
     floor: f64,
 ) -> Option<Matrix3<f64>> {
     assert_eq!(pts.len(), weights.len(), "one weight per correspondence");
-    if weights.iter().filter(|&&w| w > 0.0).count() < 6 {
+    if weights.iter().filter(|&&w| w > 0.0).count() < 6
+        || !(e.iter().all(|v| v.is_finite()) && e.norm() > 0.0)
+    {
         return None;
     }
     let (mut r, mut t) = decompose_essential(e)[0];
@@ -122,7 +125,8 @@ pub fn refine_essential(
         }
     }
     let e = essential_from_pose(&r, &t);
-    Some(e / e.norm())
+    let e = e / e.norm();
+    e.iter().all(|v| v.is_finite()).then_some(e)
 }
 
 /// The weighted median of `|res|`: the smallest value whose cumulative weight exceeds half the

@@ -91,13 +91,9 @@ pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction
         .filter(|(_, w)| **w > 0.0)
         .map(|((a, b), w)| ([a[0], a[1], b[0], b[1]], f64::from(*w)))
         .unzip();
-    let e0 = prediction.essential();
-    if !(e0.iter().all(|v| v.is_finite()) && e0.norm() > 0.0) {
-        return prediction;
-    }
-    match refine_essential(&e0, &pts, &w, REFINE_FLOOR) {
-        Some(e) if e.iter().all(|v| v.is_finite()) => Prediction::on_points(&p1, &p2, &e),
-        _ => prediction,
+    match refine_essential(&prediction.essential(), &pts, &w, REFINE_FLOOR) {
+        Some(e) => Prediction::on_points(&p1, &p2, &e),
+        None => prediction,
     }
 }
 
