@@ -477,4 +477,12 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
         .find_map(|p| p.strip_suffix(" kernels compiled")?.parse().ok())
         .unwrap_or_else(|| panic!("no kernel count in {first}"));
     assert!(compiled > 100, "{first}");
+    // the host's side of each step: the main thread's CPU time and fusion's operations
+    let ops: usize = text
+        .lines()
+        .find_map(|l| l.strip_prefix("operations per training step: "))
+        .and_then(|l| l.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no operation count in\n{text}"));
+    assert!(ops > 1000, "{ops} operations per step in\n{text}");
+    assert!(first.contains("ms main thread"), "{first}");
 }

@@ -4,9 +4,11 @@
 //! fusion computed the kNN graph wrongly (see `corrmoe_model::knn`). One row per quantity; the run
 //! fails when one is past the tolerance.
 //!
-//! Quantities downstream of a data-dependent choice (the points stage 1 keeps, the experts the
-//! router picks) are compared only where both devices made the same choice: a near-tie decided
-//! the other way by rounding is not a wrong kernel.
+//! The network's data-dependent choices (each stage's kNN graph, the experts the routers pick, the
+//! points each pruning keeps) turn on near-ties that rounding decides: a GPU's TF32 products move
+//! a tenth of the kNN's neighbours. The device therefore makes the CPU's choices
+//! (`CorrMoe::forward_following`), so that every value is compared; how far its own choices would
+//! have differed is reported beside them, and its kNN graph is rated by the distances it lists.
 
 use std::path::PathBuf;
 
@@ -15,7 +17,7 @@ use burn::prelude::*;
 use clap::Args;
 use corrmoe_config::DeviceSpec;
 use corrmoe_model::knn::knn_indices;
-use corrmoe_model::{CorrMoe, Output, PmixNoise};
+use corrmoe_model::{Choices, CorrMoe, Output, PmixNoise};
 use corrmoe_train::device::{device, to_host};
 use corrmoe_train::step::{TrainStep, batch_tensors};
 
@@ -115,61 +117,60 @@ impl Report {
     fn info(&self, what: &str, value: f64) {
         println!("| {what} | {value:.2e} | information |");
     }
-
-    /// A quantity that is compared only if both devices made the same choice `agree`.
-    fn row_if(&mut self, what: &str, agree: bool, error: impl FnOnce() -> anyhow::Result<f64>) {
-        if agree {
-            match error() {
-                Ok(e) => self.row(what, e),
-                Err(e) => self.row(&format!("{what}: {e}"), f64::INFINITY),
-            }
-        } else {
-            println!("| {what} | | not compared (a near-tie went the other way) |");
-        }
-    }
 }
 
-/// One eval pass's outputs on the CPU and on the device, compared.
+/// How often the device's own choices (`own`) differ from the CPU's (`cpu`): information, since
+/// near-ties decide them.
+fn differing_choices(report: &Report, cpu: &Choices, own: &Choices) -> anyhow::Result<()> {
+    let fraction = |a: &[Tensor<3, Int>], b: &[Tensor<3, Int>]| -> anyhow::Result<f64> {
+        let d = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| Ok(differing(&ints(x.clone())?, &ints(y.clone())?)))
+            .collect::<anyhow::Result<Vec<f64>>>()?;
+        Ok(d.iter().sum::<f64>() / d.len().max(1) as f64)
+    };
+    report.info(
+        "experts the device alone routes differently (fraction, both stages)",
+        fraction(&cpu.routing, &own.routing)?,
+    );
+    for (stage, (a, b)) in cpu.kept.iter().zip(&own.kept).enumerate() {
+        report.info(
+            &format!(
+                "points the device alone keeps differently (stage {})",
+                stage + 1
+            ),
+            differing(&ints(a.clone())?, &ints(b.clone())?),
+        );
+    }
+    Ok(())
+}
+
+/// One eval pass's outputs on the CPU and on the device (which made the CPU's choices), compared.
 fn compare_outputs(report: &mut Report, cpu: Output, dev: Output) -> anyhow::Result<()> {
-    let mut logits = cpu.logits.into_iter().zip(dev.logits);
-    for what in ["stage 1 logits w0", "stage 1 logits w1"] {
-        let (a, b) = logits.next().expect("five logit vectors");
+    let names = [
+        "stage 1 logits w0",
+        "stage 1 logits w1",
+        "stage 2 logits w0",
+        "stage 2 logits w1",
+        "solver-head logits",
+    ];
+    for (what, (a, b)) in names
+        .into_iter()
+        .zip(cpu.logits.into_iter().zip(dev.logits))
+    {
         report.row(what, rel_l2(&to_host(a)?, &to_host(b)?));
     }
-    let routing: Vec<f64> = cpu
-        .routing
-        .into_iter()
-        .zip(dev.routing)
-        .map(|(a, b)| Ok(differing(&ints(a)?, &ints(b)?)))
-        .collect::<anyhow::Result<_>>()?;
-    let routing_differs = routing.iter().sum::<f64>() / routing.len().max(1) as f64;
-    println!("| experts routed differently (fraction, both stages) | {routing_differs:.2e} | |");
-    let [k1, k2] = cpu.kept;
-    let [d1, d2] = dev.kept;
-    let kept1 = differing(&ints(k1)?, &ints(d1)?);
-    let kept2 = differing(&ints(k2)?, &ints(d2)?);
-    println!("| points kept differently (stage 1, stage 2) | {kept1:.2e}, {kept2:.2e} | |");
-    for what in ["stage 2 logits w0", "stage 2 logits w1"] {
-        let (a, b) = logits.next().expect("five logit vectors");
-        report.row_if(what, kept1 == 0.0, || {
-            Ok(rel_l2(&to_host(a)?, &to_host(b)?))
-        });
-    }
-    let (a, b) = logits.next().expect("five logit vectors");
-    let same_sets = kept1 == 0.0 && kept2 == 0.0;
-    report.row_if("solver-head logits", same_sets, || {
-        Ok(rel_l2(&to_host(a)?, &to_host(b)?))
-    });
-    report.row_if("E-hat (1 - |cos|, worst pair)", same_sets, || {
-        let (a, b) = (to_host(cpu.e_hat)?, to_host(dev.e_hat)?);
-        Ok(a.chunks(9)
-            .zip(b.chunks(9))
-            .map(|(x, y)| {
-                let dot: f64 = x.iter().zip(y).map(|(p, q)| *p as f64 * *q as f64).sum();
-                1.0 - dot.abs()
-            })
-            .fold(0.0, f64::max))
-    });
+    let (a, b) = (to_host(cpu.e_hat)?, to_host(dev.e_hat)?);
+    let worst = a
+        .chunks(9)
+        .zip(b.chunks(9))
+        .map(|(x, y)| {
+            let dot: f64 = x.iter().zip(y).map(|(p, q)| *p as f64 * *q as f64).sum();
+            1.0 - dot.abs()
+        })
+        .fold(0.0, f64::max);
+    report.row("E-hat (1 - |cos|, worst pair)", worst);
     Ok(())
 }
 
@@ -208,36 +209,32 @@ pub fn run(args: &CheckArgs) -> anyhow::Result<()> {
     let model_c = CorrMoe::new(&exp.model, &cpu.clone().autodiff());
     let model_d = model_c.clone().fork(&target.clone().autodiff());
     let off = PmixNoise::off();
-    compare_outputs(
-        &mut report,
-        model_c.valid().forward(xs_c.clone(), None, &off),
-        model_d.valid().forward(xs_d.clone(), None, &off),
+    let (eval_c, eval_d) = (model_c.valid(), model_d.valid());
+    let out_c = eval_c.forward(xs_c.clone(), None, &off);
+    let follow = out_c.choices().to_device(&target);
+    differing_choices(
+        &report,
+        &follow,
+        &eval_d.forward(xs_d.clone(), None, &off).choices(),
     )?;
+    let out_d = eval_d.forward_following(xs_d.clone(), None, &off, &follow);
+    compare_outputs(&mut report, out_c, out_d)?;
 
     // One training step's loss and gradients (PMix off: its draws are random), as training
-    // computes them.
+    // computes them, the device making the CPU's choices of that step.
     let mut exp = exp;
     exp.train.ess_start = 0;
-    let step = |model: &CorrMoe, on: &Device| -> anyhow::Result<(f32, Vec<f32>, Vec<i64>)> {
-        let grads = TrainStep::new(&exp, model, on).gradients(model, &batch, &off, 1);
-        let routing = grads
-            .out
-            .routing
-            .iter()
-            .map(|r| r.clone().flatten::<1>(0, 2));
-        let routing = ints(Tensor::cat(routing.collect(), 0))?;
+    let step = |model: &CorrMoe, on: &Device, given: Option<&Choices>| {
+        let grads = TrainStep::new(&exp, model, on).gradients(model, &batch, &off, 1, given);
         let value = to_host(grads.loss.total.inner())?[0];
-        Ok((value, to_host(Tensor::cat(grads.buckets, 0))?, routing))
+        let values = to_host(Tensor::cat(grads.buckets, 0))?;
+        anyhow::Ok((value, values, grads.out.choices()))
     };
-    let (loss_c, grad_c, route_c) = step(&model_c, &cpu)?;
-    let (loss_d, grad_d, route_d) = step(&model_d, &target)?;
-    let same_routes = differing(&route_c, &route_d) == 0.0;
-    report.row_if("training loss", same_routes, || {
-        Ok(((loss_c - loss_d) / loss_c).abs() as f64)
-    });
-    report.row_if("gradient of every parameter", same_routes, || {
-        Ok(rel_l2(&grad_c, &grad_d))
-    });
+    let (loss_c, grad_c, choices_c) = step(&model_c, &cpu, None)?;
+    let follow = choices_c.to_device(&target.clone().autodiff());
+    let (loss_d, grad_d, _) = step(&model_d, &target, Some(&follow))?;
+    report.row("training loss", ((loss_c - loss_d) / loss_c).abs() as f64);
+    report.row("gradient of every parameter", rel_l2(&grad_c, &grad_d));
 
     if report.failed.is_empty() {
         println!("check passed: {spec} agrees with the CPU");
@@ -269,7 +266,7 @@ mod tests {
             failed: Vec::new(),
         };
         report.row("close", 1e-4);
-        report.row_if("undecided", false, || unreachable!());
+        report.info("shown, not compared", 1.0);
         assert!(report.failed.is_empty());
         report.row("far", 1e-2);
         assert_eq!(report.failed, ["far"]);

@@ -45,7 +45,8 @@ if ls .device/cubecl-env.txz.part-* >/dev/null 2>&1; then
   echo "cubecl cache from an earlier machine: $(du -sh target/environment | cut -f1)"
 fi
 save_cache() {
-  [ -d target/environment ] || return 0
+  # SAVE_CACHE=0: nothing comes back but the results (a call that needs no second machine's start)
+  [ "${SAVE_CACHE:-1}" = 1 ] && [ -d target/environment ] || return 0
   rm -f "$OUT"/cubecl-env.txz.part-*
   tar -cf - -C target environment | xz -T0 -3 | split -b 15M - "$OUT/cubecl-env.txz.part-"
 }
@@ -72,9 +73,15 @@ for stage in "$@"; do
       done ;;
     opt)
       # The default configuration (dispatch "auto": dense on the GPU). The first steps compile and
-      # tune every kernel: in one session 150 s did not reach the table.
+      # tune every kernel: in one session 150 s did not reach the table. nvidia-smi samples the
+      # GPU's utilization every 200 ms meanwhile; report.py averages it over the timed steps (bench
+      # prints their times since launch, and the launch's clock is kept beside the samples).
+      nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader,nounits \
+        -lms 200 > "$OUT/smi_opt.csv" 2>/dev/null & smi=$!
+      date +%s.%N > "$OUT/launch_opt.txt"
       timeout ${OPT_LIMIT:-400} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
-        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt" ;;
+        --json "$OUT/corrmoe_bench.json" 2>&1 | tee "$OUT/corrmoe_bench.txt"
+      kill $smi ;;
     warm)
       # The same bench again: kernels from the cache that `opt` wrote (PTX, and autotune results).
       timeout ${WARM_LIMIT:-150} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \

@@ -17,8 +17,10 @@ import sys
 from pathlib import Path
 
 FIRST = re.compile(r"bench: train 1/\d+ \(warm-up\): [\d.]+ ms \(([\d.]+) s since launch"
-                   r"(?:, (\d+) kernels compiled, (\d+) autotune runs)?\)")
+                   r"(?:, (\d+) kernels compiled, (\d+) autotune runs)?(?:; [^)]*)?\)")
 TIMED = re.compile(r"bench: train \d+/\d+: ([\d.]+) ms")
+# a timed training step's end, in seconds since launch
+TIMED_END = re.compile(r"bench: train \d+/\d+: ([\d.]+) ms \(([\d.]+) s since launch")
 
 
 def corrmoe(d, name):
@@ -34,6 +36,31 @@ def corrmoe(d, name):
         return (*first, r.get("train_ms"), r.get("train_peak_gib"))
     timed = sorted(float(t) for t in TIMED.findall(log))
     return (*first, timed[len(timed) // 2] if timed else None, None)
+
+
+def utilization(d, name):
+    """(mean GPU utilization %, samples) over the timed training steps of the bench run whose
+    nvidia-smi samples the `opt` stage kept (smi_opt.csv, launch_opt.txt), or None."""
+    smi, launch, txt = d / "smi_opt.csv", d / "launch_opt.txt", d / f"{name}.txt"
+    if not (smi.exists() and launch.exists() and txt.exists()):
+        return None
+    from datetime import datetime
+    t0 = float(launch.read_text())
+    steps = [(float(e) - float(ms) / 1e3, float(e)) for ms, e in TIMED_END.findall(txt.read_text(errors="replace"))]
+    if not steps:
+        return None
+    start, end = t0 + steps[0][0], t0 + steps[-1][1]
+    util = []
+    for line in smi.read_text().splitlines():
+        parts = [p.strip() for p in line.split(",")]
+        try:
+            t = datetime.strptime(parts[0], "%Y/%m/%d %H:%M:%S.%f").timestamp()
+            u = float(parts[1])
+        except (ValueError, IndexError):
+            continue
+        if start <= t <= end:
+            util.append(u)
+    return (sum(util) / len(util), len(util)) if util else None
 
 
 def num(x, f="{:.1f}"):
@@ -68,6 +95,16 @@ def main(d):
         first = m.get("train_first_step_ms")
         print(f"| {label} | `bench.py --B 32 --N 2000 --modes {m['mode']}` | {num(first and first / 1e3)} (first step) "
               f"| {num(m['train_ms'])} | {num(m['train_it_s'], '{:.2f}')} | {num(m.get('train_peak_reserved_gib'), '{:.2f}')} |")
+    js = d / "corrmoe_bench.json"
+    if js.exists():
+        r = json.loads(js.read_text())
+        if r.get("train_host_main_ms") is not None and r.get("train_ms"):
+            print(f"corrmoe, cold, per timed step: main thread CPU {r['train_host_main_ms']:.0f} ms "
+                  f"({100 * r['train_host_main_ms'] / r['train_ms']:.0f} % of the step), device threads "
+                  f"{r['train_host_servers_ms']:.0f} ms, {r.get('train_ops')} operations in {r.get('train_blocks')} blocks")
+    u = utilization(d, "corrmoe_bench")
+    if u:
+        print(f"corrmoe, cold: GPU utilization over the timed steps (nvidia-smi, 200 ms): mean {u[0]:.1f} % of {u[1]} samples")
     if base and torch.get("modes"):
         ratios = [f"{m['mode']} {m['train_ms'] / base:.2f}x" for m in torch["modes"] if "error" not in m]
         print("PyTorch ms/step over corrmoe's (above 1: corrmoe faster): " + ", ".join(ratios))

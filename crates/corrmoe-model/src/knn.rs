@@ -16,7 +16,7 @@ pub fn knn_indices(x: Tensor<3>, k: usize) -> Tensor<3, Int> {
     if neg_dist.device().without_autodiff() == Device::flex() {
         return top_k_by_selection(neg_dist, k);
     }
-    neg_dist.topk_with_indices(k, 2).1
+    crate::top_k::top_k_indices(neg_dist, k, 2)
 }
 
 /// Indices of the `k` largest entries of each row of `scores: [B, N, M]`, largest first (by

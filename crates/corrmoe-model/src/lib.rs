@@ -19,11 +19,12 @@ pub mod order_aware;
 pub mod pmix;
 pub mod rows;
 pub mod stage;
+pub mod top_k;
 
 pub use eight_point::{episym, weighted_eight_point};
 // Where the shared kernels lived before they had a module of their own.
 pub use kernels::{affine, gelu};
-pub use network::{CorrMoe, Output, min_points};
+pub use network::{Choices, CorrMoe, Output, min_points};
 pub use pmix::{PmixNoise, PmixSampler};
 
 pub use corrmoe_config::{Gate, ModelConfig};

@@ -12,6 +12,7 @@ use crate::flow_attention::FlowAttention;
 use crate::gelu::gelu;
 use crate::layers::linear;
 use crate::rows;
+use crate::top_k::top_k;
 use corrmoe_config::{Dispatch, Gate, ModelConfig};
 
 /// Whether `dispatch` runs every expert on every token on `device` (`Auto`: everywhere but on
@@ -86,9 +87,13 @@ impl Moe {
         apply(&self.router2, gelu(apply(&self.router1, x)))
     }
 
-    /// Per-expert combination weights `[B, N, E]` (zero for unselected experts).
-    pub fn weights(&self, z: Tensor<3>) -> (Tensor<3>, Routing) {
-        let (top, selected) = z.clone().topk_with_indices(self.top_k, 2);
+    /// Per-expert combination weights `[B, N, E]` (zero for unselected experts), from the router's
+    /// logits `z`; the experts are the `top_k` best unless `given` names them.
+    pub fn weights(&self, z: Tensor<3>, given: Option<Tensor<3, Int>>) -> (Tensor<3>, Routing) {
+        let (top, selected) = match given {
+            Some(selected) => (z.clone().gather(2, selected.clone()), selected),
+            None => top_k(z.clone(), self.top_k, 2),
+        };
         let probs = softmax(z.clone(), 2);
         let w = if self.switch_gate {
             probs.clone().gather(2, selected.clone())
@@ -106,8 +111,9 @@ impl Moe {
     /// selected experts' outputs. Sparse dispatch runs each expert on its own tokens only
     /// (top-k/E of the dense FLOPs; the routing is read back once per layer to size the
     /// groups); dense dispatch runs every expert on every token and lets the zero weights select.
-    pub fn forward(&self, x: Tensor<3>) -> (Tensor<3>, Routing) {
-        let (w, routing) = self.weights(self.logits(x.clone()));
+    /// `given`: the experts chosen beforehand ([`Self::weights`]).
+    pub fn forward(&self, x: Tensor<3>, given: Option<Tensor<3, Int>>) -> (Tensor<3>, Routing) {
+        let (w, routing) = self.weights(self.logits(x.clone()), given);
         if self.dense {
             let [b, n, _] = w.dims();
             let y = self
@@ -192,9 +198,10 @@ impl BiFusion {
         }
     }
 
-    pub fn forward(&self, t: Tensor<3>) -> (Tensor<3>, Routing) {
+    /// `given`: the experts chosen beforehand ([`Moe::weights`]).
+    pub fn forward(&self, t: Tensor<3>, given: Option<Tensor<3, Int>>) -> (Tensor<3>, Routing) {
         let t = self.norm1.forward(t.clone() + self.attn.forward(t));
-        let (m, routing) = self.moe.forward(t.clone());
+        let (m, routing) = self.moe.forward(t.clone(), given);
         (self.norm2.forward(t + m), routing)
     }
 }

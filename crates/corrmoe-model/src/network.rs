@@ -38,10 +38,47 @@ pub struct Output {
     pub w2: Tensor<3>,
     /// Indices kept by stage 1 `[B, N/2]` (into the input) and stage 2 `[B, N/4]` (into stage 1's).
     pub kept: [Tensor<2, Int>; 2],
+    /// Each stage's kNN graph `[B, n, k]` (indices within each sample).
+    pub graphs: [Tensor<3, Int>; 2],
     /// Selected experts of every Bi-Fusion layer, stage 1 then stage 2, `[B, n, top_k]` each.
     pub routing: Vec<Tensor<3, Int>>,
     /// The load-balancing term (`moe::Routing::balance`), averaged over the Bi-Fusion layers `[1]`.
     pub balance: Tensor<1>,
+}
+
+/// The data-dependent choices of one forward pass: each stage's kNN graph, the experts of every
+/// Bi-Fusion layer and the points each pruning kept. [`CorrMoe::forward_following`] makes them
+/// again on other values, so that two devices whose rounding differs (a GPU's TF32 products move
+/// near-ties in the kNN and the router) can be compared value by value (`corrmoe-launch check`).
+#[derive(Clone)]
+pub struct Choices {
+    pub graphs: [Tensor<3, Int>; 2],
+    pub routing: Vec<Tensor<3, Int>>,
+    pub kept: [Tensor<2, Int>; 2],
+}
+
+impl Output {
+    /// The choices this pass made.
+    pub fn choices(&self) -> Choices {
+        Choices {
+            graphs: self.graphs.clone(),
+            routing: self.routing.clone(),
+            kept: self.kept.clone(),
+        }
+    }
+}
+
+impl Choices {
+    /// The same choices on `device`.
+    pub fn to_device(&self, device: &Device) -> Self {
+        let to = |t: &Tensor<3, Int>| t.clone().to_device(device);
+        let [k1, k2] = &self.kept;
+        Self {
+            graphs: self.graphs.each_ref().map(to),
+            routing: self.routing.iter().map(to).collect(),
+            kept: [k1.clone().to_device(device), k2.clone().to_device(device)],
+        }
+    }
 }
 
 /// Smallest per-pair match count the network of `cfg` can process: `k` neighbours in each stage
@@ -174,12 +211,48 @@ impl CorrMoe {
     /// the labels of the pruned sets); `pmix`: this step's PMix draws (`PmixNoise::off()` in
     /// evaluation).
     pub fn forward(&self, xs: Tensor<3>, ys: Option<Tensor<2>>, pmix: &PmixNoise) -> Output {
+        self.run(xs, ys, pmix, None)
+    }
+
+    /// [`Self::forward`], making the `given` choices (of another pass over the same batch)
+    /// instead of its own.
+    pub fn forward_following(
+        &self,
+        xs: Tensor<3>,
+        ys: Option<Tensor<2>>,
+        pmix: &PmixNoise,
+        given: &Choices,
+    ) -> Output {
+        self.run(xs, ys, pmix, Some(given))
+    }
+
+    fn run(
+        &self,
+        xs: Tensor<3>,
+        ys: Option<Tensor<2>>,
+        pmix: &PmixNoise,
+        given: Option<&Choices>,
+    ) -> Output {
         let [b, n, _] = xs.dims();
         let (n1, n2) = (self.kept(n), self.kept(self.kept(n)));
         let (p1, p2) = pmix.sites.split_at(SITES_PER_STAGE);
+        let layers1 = self.stage1.fusion.len();
+        let stage = |i: usize| {
+            given.map(|c| {
+                let routes = match i {
+                    0 => &c.routing[..layers1],
+                    _ => &c.routing[layers1..],
+                };
+                (c.graphs[i].clone(), routes)
+            })
+        };
+        let kept = |i: usize, scores: Tensor<2>, keep: usize| match given {
+            Some(c) => c.kept[i].clone(),
+            None => top_indices(scores, keep),
+        };
 
-        let s1 = self.stage1.forward(xs.clone(), p1);
-        let idx1 = top_indices(s1.w1.clone(), n1);
+        let s1 = self.stage1.forward(xs.clone(), p1, stage(0));
+        let idx1 = kept(0, s1.w1.clone(), n1);
         let x1 = gather_rows(xs.clone(), idx1.clone());
         let side = |w: Tensor<2>| relu(tanh(w.detach().gather(1, idx1.clone()))).unsqueeze_dim(2);
         let x_in2 = Tensor::cat(
@@ -187,8 +260,8 @@ impl CorrMoe {
             2,
         );
 
-        let s2 = self.stage2.forward(x_in2.detach(), p2);
-        let idx2 = top_indices(s2.w1.clone(), n2);
+        let s2 = self.stage2.forward(x_in2.detach(), p2, stage(1));
+        let idx2 = kept(1, s2.w1.clone(), n2);
         let x2 = gather_rows(x1, idx2.clone());
         let w2 = self.stage2.solver_logits(gather_rows(s2.h, idx2.clone()));
         let e_hat = weighted_eight_point(x2, w2.clone(), self.eight_point);
@@ -214,6 +287,7 @@ impl CorrMoe {
             y_hat,
             w2,
             kept: [idx1, idx2],
+            graphs: [s1.graph, s2.graph],
             routing,
             balance,
         }

@@ -50,6 +50,8 @@ pub struct StageFeatures {
     pub w1: Tensor<2>,
     /// Prediction features `[B, N, C]`.
     pub h: Tensor<3>,
+    /// The kNN graph `[B, N, k]` of the edge features.
+    pub graph: Tensor<3, Int>,
     /// Selected experts `[B, N, top_k]` of every Bi-Fusion layer.
     pub routing: Vec<Tensor<3, Int>>,
     /// The load-balancing term of every Bi-Fusion layer (`moe::Routing::balance`).
@@ -84,8 +86,15 @@ impl PruningStage {
         }
     }
 
-    /// `x: [B, N, Cin]`; `pmix`: this stage's three PMix draws.
-    pub fn forward(&self, x: Tensor<3>, pmix: &[Option<PmixDraw>]) -> StageFeatures {
+    /// `x: [B, N, Cin]`; `pmix`: this stage's three PMix draws; `given`: the kNN graph and each
+    /// Bi-Fusion layer's experts chosen beforehand (by another run: [`crate::network::Choices`]),
+    /// else the stage chooses them.
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        pmix: &[Option<PmixDraw>],
+        given: Option<(Tensor<3, Int>, &[Tensor<3, Int>])>,
+    ) -> StageFeatures {
         assert_eq!(pmix.len(), SITES_PER_STAGE);
         let [b, n, _] = x.dims();
         let eps = self.pmix_eps;
@@ -93,8 +102,11 @@ impl PruningStage {
         let f = self.stem_blocks.iter().fold(f, |f, blk| blk.forward(f));
         let fm = mix(f, pmix[0].as_ref(), eps);
         let fi = mix(self.implicit.forward(fm.clone()), pmix[1].as_ref(), eps);
-        let graph = knn_indices(fm.clone(), self.k);
-        let ge = self.annular.forward(self.mdab.forward(fm, graph));
+        let (graph, routes) = match given {
+            Some((graph, routes)) => (graph, Some(routes)),
+            None => (knn_indices(fm.clone(), self.k), None),
+        };
+        let ge = self.annular.forward(self.mdab.forward(fm, graph.clone()));
         let ge = mix(ge, pmix[2].as_ref(), eps);
         let mut t = Tensor::cat(vec![fi, ge], 2); // [B,N,2C]
         if let Some(reduce) = &self.reduce {
@@ -102,8 +114,8 @@ impl PruningStage {
         }
         let w0 = apply(&self.linear0, t.clone()).reshape([b, n]);
         let (mut routing, mut balance) = (Vec::new(), Vec::new());
-        for layer in &self.fusion {
-            let (next, r) = layer.forward(t);
+        for (i, layer) in self.fusion.iter().enumerate() {
+            let (next, r) = layer.forward(t, routes.map(|r| r[i].clone()));
             t = next;
             routing.push(r.selected);
             balance.push(r.balance);
@@ -114,6 +126,7 @@ impl PruningStage {
             w0,
             w1,
             h,
+            graph,
             routing,
             balance,
         }

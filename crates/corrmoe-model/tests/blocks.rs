@@ -228,7 +228,8 @@ fn the_balance_term_is_one_when_balanced_and_e_when_one_expert_takes_all() {
             .collect();
         Tensor::<3>::from_data(TensorData::new(z, [1, 12, 4]), &device).require_grad()
     };
-    let balance = |z: Tensor<3>, top_k| values(moe_with(top_k, Gate::Switch).weights(z).1.balance);
+    let balance =
+        |z: Tensor<3>, top_k| values(moe_with(top_k, Gate::Switch).weights(z, None).1.balance);
     let spread = logits(&|t| t % 4);
     assert_close("balanced", &balance(spread.clone(), 1), &[1.0], 1e-4);
     assert_close("top-2, balanced", &balance(spread, 2), &[1.0], 1e-4);
@@ -236,7 +237,7 @@ fn the_balance_term_is_one_when_balanced_and_e_when_one_expert_takes_all() {
     assert_close("one expert", &balance(collapsed.clone(), 1), &[4.0], 1e-4);
     // the router gets a gradient from it with either gate: towards the unused experts
     for gate in [Gate::Paper, Gate::Switch] {
-        let (_, routing) = moe_with(1, gate).weights(collapsed.clone());
+        let (_, routing) = moe_with(1, gate).weights(collapsed.clone(), None);
         let grads = routing.balance.backward();
         let dz = values(collapsed.grad(&grads).unwrap());
         assert!(dz.iter().any(|g| g.abs() > 0.0), "{gate:?}: no gradient");
@@ -254,7 +255,7 @@ fn top_k_routing_picks_the_largest_logits_and_honours_k() {
         e.into_iter().map(|x| x / s).collect::<Vec<_>>()
     };
     // paper gate, k = 1: the arg-max expert gets exactly weight 1
-    let (w, r) = moe_with(1, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device));
+    let (w, r) = moe_with(1, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device), None);
     assert_eq!(values(w), vec![0., 1., 0., 0., 1., 0., 0., 0.]);
     assert_eq!(
         r.selected
@@ -265,7 +266,7 @@ fn top_k_routing_picks_the_largest_logits_and_honours_k() {
         vec![1, 0]
     );
     // paper gate, k = 2: softmax over the two selected logits, zero elsewhere
-    let (w, _) = moe_with(2, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device));
+    let (w, _) = moe_with(2, Gate::Paper).weights(tensor3(&z, [1, 2, 4], &device), None);
     let w = values(w);
     let a = softmax(&[2.0, 0.5]);
     let b = softmax(&[3.0, 2.5]);
@@ -274,7 +275,7 @@ fn top_k_routing_picks_the_largest_logits_and_honours_k() {
         assert!((g - e).abs() < 1e-6, "{w:?}");
     }
     // switch gate: the selected entries of the full softmax, not renormalised
-    let (w, _) = moe_with(1, Gate::Switch).weights(tensor3(&z, [1, 2, 4], &device));
+    let (w, _) = moe_with(1, Gate::Switch).weights(tensor3(&z, [1, 2, 4], &device), None);
     let w = values(w);
     let full = softmax(&z[..4]);
     assert!((w[1] - full[1]).abs() < 1e-6 && w[0] == 0.0 && w[2] == 0.0 && w[3] == 0.0);
@@ -308,9 +309,9 @@ fn sparse_dispatch_equals_every_expert_run_densely() {
         let big: Vec<f32> = random(4, b * n * d).iter().map(|v| v * scale).collect();
         let x = tensor3(&big, [b, n, d], &device).require_grad();
         let probe = tensor3(&random(5, b * n * d), [b, n, d], &device);
-        let (sparse, routing) = moe.forward(x.clone());
+        let (sparse, routing) = moe.forward(x.clone(), None);
         moe.dense = true;
-        let (dense, _) = moe.forward(x.clone());
+        let (dense, _) = moe.forward(x.clone(), None);
         let used: std::collections::BTreeSet<i64> = routing
             .selected
             .into_data()

@@ -36,6 +36,44 @@ fn output_shapes_of_both_stages() {
     }
 }
 
+/// Told another pass's choices, the network makes those and no others: its own, given back, change
+/// nothing; another batch's graphs, experts and kept points change the outputs and come out as given.
+#[test]
+fn a_pass_following_given_choices_makes_them() {
+    let device = Device::flex();
+    let model = CorrMoe::new(&tiny_config(), &device);
+    let batch = |seed| {
+        let data = two_view(seed, 2, 64, 0.5, 1e-3);
+        tensor3(&data.xs, [2, 64, 4], &device)
+    };
+    let (xs, other) = (batch(1), batch(2));
+    let off = PmixNoise::off();
+    let own = model.forward(xs.clone(), None, &off);
+    let again = model.forward_following(xs.clone(), None, &off, &own.choices());
+    for (a, b) in own.logits.iter().zip(&again.logits) {
+        assert_eq!(values(a.clone()), values(b.clone()));
+    }
+    let theirs = model.forward(other, None, &off).choices();
+    let told = model.forward_following(xs, None, &off, &theirs);
+    fn ints<const D: usize>(t: &Tensor<D, Int>) -> Vec<i64> {
+        t.clone()
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec()
+            .unwrap()
+    }
+    let mine = told.choices();
+    assert_eq!(ints(&mine.graphs[1]), ints(&theirs.graphs[1]));
+    for (a, b) in mine.routing.iter().zip(&theirs.routing) {
+        assert_eq!(ints(a), ints(b));
+    }
+    assert_eq!(ints(&mine.kept[1]), ints(&theirs.kept[1]));
+    assert_ne!(
+        values(told.logits[0].clone()),
+        values(own.logits[0].clone())
+    );
+}
+
 /// The L1 norm of every float parameter's gradient, `None` where backward never reached it.
 struct GradProbe<'a> {
     grads: &'a Gradients,

@@ -9,7 +9,7 @@ use burn::prelude::*;
 use corrmoe_config::Experiment;
 use corrmoe_data::Batch;
 use corrmoe_dist::Collective;
-use corrmoe_model::{CorrMoe, Output, PmixNoise};
+use corrmoe_model::{Choices, CorrMoe, Output, PmixNoise};
 
 use crate::adam::Adam;
 use crate::device::to_host;
@@ -79,15 +79,21 @@ impl TrainStep {
     }
 
     /// Forward, losses and backward on this rank: the gradients as buckets (not yet reduced).
+    /// `given`: the forward's choices, from another pass over the batch (`check` compares two
+    /// devices so); else the network makes its own.
     pub fn gradients(
         &self,
         model: &CorrMoe,
         batch: &Batch,
         noise: &PmixNoise,
         iteration: u64,
+        given: Option<&Choices>,
     ) -> Gradients {
         let (xs, ys, virt) = batch_tensors(batch, &self.device.clone().autodiff());
-        let out = model.forward(xs, Some(ys), noise);
+        let out = match given {
+            Some(choices) => model.forward_following(xs, Some(ys), noise, choices),
+            None => model.forward(xs, Some(ys), noise),
+        };
         let loss = self.loss.loss(&out, virt, iteration);
         let mut grads = GradientsParams::from_grads(loss.total.backward(), model);
         let buckets = self.buckets.flatten(&mut grads, &self.device);
@@ -111,7 +117,7 @@ impl TrainStep {
         stop: bool,
         collective: &mut dyn Collective,
     ) -> anyhow::Result<(CorrMoe, StepReport)> {
-        let grads = self.gradients(&model, batch, noise, iteration);
+        let grads = self.gradients(&model, batch, noise, iteration, None);
         self.update(model, grads, lr, stop, collective)
     }
 

@@ -21,6 +21,10 @@ use rand::SeedableRng;
 
 use crate::flags::{positive, unit};
 
+mod host;
+
+use host::{HostCost, HostMeter};
+
 #[derive(Args)]
 pub struct BenchArgs {
     /// Experiment whose model and loss settings to use (default: the paper's configuration;
@@ -55,25 +59,38 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// What [`timed`] measured over the timed steps.
+struct Timed<S> {
+    state: S,
+    ms: Vec<f64>,
+    host: Vec<HostCost>,
+    kernels: Kernels,
+}
+
 /// Runs `body` on `state` for the warm-up and then the timed steps (told which it is in) and returns
-/// the state, the timed steps' milliseconds and, with a kernel log, what the timed steps compiled
-/// and tuned. Each step is reported on stderr as it ends: on a GPU the first steps compile and
-/// tune every kernel, which takes long, and a silent wait looks like a hang.
+/// the state, the timed steps' milliseconds and host costs and, with a kernel log, what the timed
+/// steps compiled and tuned. Each step is reported on stderr as it ends: on a GPU the first steps
+/// compile and tune every kernel, which takes long, and a silent wait looks like a hang. `body`
+/// ends each step with a device sync, so that the step's host cost is all counted.
 fn timed<S>(
     what: &str,
     args: &BenchArgs,
     log: Option<&KernelLog>,
+    meter: &HostMeter,
     mut state: S,
     mut body: impl FnMut(S, bool) -> anyhow::Result<S>,
-) -> anyhow::Result<(S, Vec<f64>, Kernels)> {
+) -> anyhow::Result<Timed<S>> {
     let mut ms = Vec::with_capacity(args.steps);
+    let mut host = Vec::with_capacity(args.steps);
     let mut after_warmup = Kernels::default();
     let mut mark = log.map(KernelLog::mark).transpose()?;
     for step in 0..args.warmup + args.steps {
-        let t0 = Instant::now();
         let timed = step >= args.warmup;
+        let from = meter.mark();
+        let t0 = Instant::now();
         state = body(state, timed)?;
         let elapsed = t0.elapsed().as_secs_f64() * 1e3;
+        let cost = meter.since(from);
         let kind = if timed { "" } else { " (warm-up)" };
         let mut kernels = String::new();
         if let (Some(log), Some(from)) = (log, mark) {
@@ -91,16 +108,33 @@ fn timed<S>(
             mark = Some(to);
         }
         eprintln!(
-            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch{kernels})",
+            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch{kernels}; {cost})",
             step + 1,
             args.warmup + args.steps,
             launched().elapsed().as_secs_f64()
         );
         if timed {
             ms.push(elapsed);
+            host.push(cost);
         }
     }
-    Ok((state, ms, after_warmup))
+    Ok(Timed {
+        state,
+        ms,
+        host,
+        kernels: after_warmup,
+    })
+}
+
+/// The median of each of the steps' host figures.
+fn median_cost(costs: &[HostCost]) -> HostCost {
+    let of = |f: fn(&HostCost) -> f64| median(costs.iter().map(f).collect());
+    HostCost {
+        main_ms: of(|c| c.main_ms),
+        servers_ms: of(|c| c.servers_ms),
+        ops: of(|c| c.ops as f64) as u64,
+        blocks: of(|c| c.blocks as f64) as u64,
+    }
 }
 
 /// cubecl's compilation and autotune logs, read back to count what each step compiled and tuned
@@ -298,48 +332,58 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     // With --phases each half of the step ends in a device sync: the split, at some cost to it.
     let mut phases = [Vec::new(), Vec::new()];
     let sync = || plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"));
-    let (model, times, kernels) = timed("train", args, log.as_ref(), model, |model, timed| {
-        let noise = sampler.sample(b, &mut rng);
-        let (model, report) = if args.phases {
-            let t = Instant::now();
-            let grads = step.gradients(&model, &batch, &noise, 1);
-            sync()?;
-            let t_grads = t.elapsed().as_secs_f64() * 1e3;
-            let t = Instant::now();
-            let done = step.update(model, grads, exp.train.lr, false, &mut Solo)?;
+    let meter = HostMeter::install();
+    let train = timed(
+        "train",
+        args,
+        log.as_ref(),
+        &meter,
+        model,
+        |model, timed| {
+            let noise = sampler.sample(b, &mut rng);
+            let (model, report) = if args.phases {
+                let t = Instant::now();
+                let grads = step.gradients(&model, &batch, &noise, 1, None);
+                sync()?;
+                let t_grads = t.elapsed().as_secs_f64() * 1e3;
+                let t = Instant::now();
+                let done = step.update(model, grads, exp.train.lr, false, &mut Solo)?;
+                sync()?;
+                if timed {
+                    phases[0].push(t_grads);
+                    phases[1].push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                done
+            } else {
+                step.run(model, &batch, &noise, 1, exp.train.lr, false, &mut Solo)?
+            };
             sync()?;
             if timed {
-                phases[0].push(t_grads);
-                phases[1].push(t.elapsed().as_secs_f64() * 1e3);
+                losses.push(report.loss);
             }
-            done
-        } else {
-            step.run(model, &batch, &noise, 1, exp.train.lr, false, &mut Solo)?
-        };
-        sync()?;
-        if timed {
-            losses.push(report.loss);
-        }
-        Ok(model)
-    })?;
+            Ok(model)
+        },
+    )?;
     let phase_ms: Vec<f64> = phases
         .into_iter()
         .filter(|p| !p.is_empty())
         .map(median)
         .collect();
     let train_peak = peak_gib(&plain);
-    let train_ms = median(times);
+    let train_ms = median(train.ms);
+    let train_host = median_cost(&train.host);
+    let kernels = train.kernels;
 
-    let eval_model = model.valid();
+    let eval_model = train.state.valid();
     let xs1 = Tensor::<3>::from_data(
         TensorData::new(batch.xs[..batch.n * 4].to_vec(), [1, batch.n, 4]),
         &plain,
     );
-    let (_, infer, _) = timed("infer", args, log.as_ref(), (), |(), _| {
+    let infer = timed("infer", args, log.as_ref(), &meter, (), |(), _| {
         let out = eval_model.forward(xs1.clone(), None, &PmixNoise::off());
         to_host(out.e_hat).map(drop)
     })?;
-    let infer_ms = median(infer);
+    let infer_ms = median(infer.ms);
 
     // `prune` as users run it: one pass over the B pairs, then each pair's direct pose
     let pairs: Vec<crate::prune::Input> = batch
@@ -353,10 +397,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             xs: xs.to_vec(),
         })
         .collect();
-    let (_, pruning, _) = timed("prune", args, log.as_ref(), (), |(), _| {
+    let pruning = timed("prune", args, log.as_ref(), &meter, (), |(), _| {
         crate::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain).map(drop)
     })?;
-    let prune_ms = median(pruning);
+    let prune_ms = median(pruning.ms);
     let prune_pairs_s = b as f64 * 1e3 / prune_ms;
     let peak = |p: Option<f64>| p.map(|g| format!("{g:.2}")).unwrap_or_else(|| "n/a".into());
     println!("| mode | ms/step | it/s | peak GiB (reserved) |");
@@ -376,9 +420,19 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         println!("| - all-reduce, checks, read-back, adam | {update:.1} | | |");
     }
     println!(
+        "| - host CPU: main thread / device threads | {:.1} / {:.1} | | |",
+        train_host.main_ms, train_host.servers_ms
+    );
+    println!(
         "| prune (B={b} pairs per pass + poses) | {prune_ms:.1} | {prune_pairs_s:.2} pairs/s | {} |",
         peak(peak_gib(&plain))
     );
+    if train_host.ops > 0 {
+        println!(
+            "operations per training step: {} recorded, run in {} blocks (fused kernels or single operations)",
+            train_host.ops, train_host.blocks
+        );
+    }
     println!(
         "losses over timed steps: first {:.4}, last {:.4}",
         losses[0],
@@ -389,6 +443,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "device": spec.to_string(), "batch": b, "n": batch.n, "steps": args.steps,
             "train_ms": train_ms, "phases_ms": phase_ms, "train_peak_gib": train_peak, "infer_ms": infer_ms,
             "prune_ms": prune_ms, "prune_pairs_per_s": prune_pairs_s, "losses": losses,
+            "train_host_main_ms": train_host.main_ms, "train_host_servers_ms": train_host.servers_ms,
+            "train_ops": train_host.ops, "train_blocks": train_host.blocks,
         });
         if log.is_some() {
             json["train_kernels_compiled"] = kernels.compiled.len().into();
