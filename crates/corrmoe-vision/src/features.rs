@@ -37,6 +37,19 @@ impl Features {
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }
+
+    /// The descriptors as bytes, one row of 128 per keypoint (COLMAP's layout). OpenCV's SIFT
+    /// values are whole numbers in 0..=255 held as floats, so the bytes lose nothing.
+    pub fn descriptor_bytes(&self) -> Result<Vec<u8>> {
+        let values = self
+            .descriptors
+            .data_typed::<f32>()
+            .map_err(cv(|| "reading SIFT descriptors".to_string()))?;
+        Ok(values
+            .iter()
+            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .collect())
+    }
 }
 
 /// SIFT settings: the dumps' (OANet: 2,000 features, contrast threshold 1e-5, OpenCV's defaults

@@ -43,6 +43,12 @@ impl CameraModel {
         MODELS.iter().find(|m| m.0 == self).expect("listed").1
     }
 
+    /// COLMAP's id of the model (`cameras.model` in its database, the model field of
+    /// `cameras.bin`).
+    pub fn id(self) -> i32 {
+        MODELS.iter().find(|m| m.0 == self).expect("listed").2
+    }
+
     pub(crate) fn params(self) -> usize {
         MODELS.iter().find(|m| m.0 == self).expect("listed").3
     }
@@ -55,7 +61,8 @@ impl CameraModel {
             .ok_or_else(|| unsupported(file, name))
     }
 
-    pub(crate) fn from_id(file: &Path, id: i32) -> Result<Self> {
+    /// The model of COLMAP's id `id`; an error naming `file` for a model corrmoe does not read.
+    pub fn from_id(file: &Path, id: i32) -> Result<Self> {
         if let Some(m) = MODELS.iter().find(|m| m.2 == id) {
             return Ok(m.0);
         }
@@ -123,7 +130,7 @@ impl Camera {
     /// A camera as COLMAP stores it, moved to OpenCV's pixel convention: COLMAP puts the centre
     /// of the top-left pixel at (0.5, 0.5), OpenCV (whose keypoints corrmoe uses) at (0, 0), so
     /// the principal point moves by half a pixel.
-    pub(crate) fn from_colmap(
+    pub fn from_colmap(
         file: &Path,
         model: CameraModel,
         width: u64,
