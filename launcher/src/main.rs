@@ -1,9 +1,12 @@
 //! `corrmoe-launch`: train an experiment (one worker per GPU), run its sweep, evaluate, inspect,
-//! make synthetic data, benchmark, match photographs, dump reconstructions.
+//! make synthetic data, benchmark, match photographs, dump reconstructions, write and prune COLMAP
+//! databases.
 
 mod bench;
 mod check;
+mod colmap;
 mod commands;
+mod compare;
 mod export;
 mod flags;
 mod images;
@@ -118,10 +121,17 @@ enum Command {
     /// Prune correspondences with a trained model: inlier mask, weights, E-hat and pose per pair.
     Prune(prune::PruneArgs),
     /// Two photographs to pruned matches and a pose: SIFT, nearest-neighbour matches, the model,
-    /// the pose; a JSON result and, with `--draw`, a picture.
+    /// the pose; a JSON result and, with `--draw`, a picture. With `--images DIR --database
+    /// out.db`, a folder of photographs to a COLMAP database for `colmap mapper`.
     Match(images::MatchArgs),
+    /// Prune the matches of a COLMAP database with a trained model: its two-view geometries
+    /// replaced by the kept matches, E, F and the pose (in place of COLMAP's verification).
+    PruneDatabase(colmap::PruneDatabaseArgs),
     /// Training data from a COLMAP model or a list of posed images, in the OANet/CLNet layout.
     Dump(images::DumpArgs),
+    /// A reconstruction's relative poses against known ones: images registered, median pose
+    /// error and AUC@5/10/20 over every pair of reference images.
+    ComparePoses(compare::ComparePosesArgs),
     /// Write a trained model's weights as a self-contained safetensors file.
     Export(export::ExportArgs),
     /// Table of a sweep's members (overrides, final and best validation metrics, throughput),
@@ -185,6 +195,8 @@ fn main() -> ExitCode {
         Some(Command::Prune(args)) => prune::run(&args),
         Some(Command::Match(args)) => images::run_match(&args),
         Some(Command::Dump(args)) => images::run_dump(&args),
+        Some(Command::PruneDatabase(args)) => colmap::run_prune_database(&args),
+        Some(Command::ComparePoses(args)) => compare::run(&args),
         Some(Command::Export(args)) => export::run(&args),
         Some(Command::Summary { sweep_dir }) => summary::run(&sweep_dir),
         None => match &cli.run.experiment {

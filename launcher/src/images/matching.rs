@@ -22,10 +22,14 @@ use crate::prune::{self, Input, commit, inverse, json_doc, write_json_value};
 const DRAWN: (usize, usize) = (250, 100);
 
 pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
+    let (Some(image1), Some(image2), Some(output)) = (&args.image1, &args.image2, &args.output)
+    else {
+        unreachable!("clap requires both images and --output without --images");
+    };
     ensure!(
-        args.output.extension().is_some_and(|e| e == "json"),
+        output.extension().is_some_and(|e| e == "json"),
         "--output {}: give a .json file",
-        args.output.display()
+        output.display()
     );
     if let Some(draw) = &args.draw {
         ensure!(
@@ -40,12 +44,12 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let trained = load_trained(&args.model, args.best, &dev)?;
     let min = min_points(&trained.experiment.model);
 
-    let f1 = sift.detect(&args.image1)?;
-    let f2 = sift.detect(&args.image2)?;
+    let f1 = sift.detect(image1)?;
+    let f2 = sift.detect(image2)?;
     ensure!(
         f1.len() >= min,
         "{}: SIFT found {} features, so there are {} matches; the network needs at least {min}",
-        args.image1.display(),
+        image1.display(),
         f1.len(),
         f1.len()
     );
@@ -58,8 +62,8 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         );
     }
     let (inv1, inv2) = (
-        inverse(&k1, &format!("image 1 ({})", args.image1.display()))?,
-        inverse(&k2, &format!("image 2 ({})", args.image2.display()))?,
+        inverse(&k1, &format!("image 1 ({})", image1.display()))?,
+        inverse(&k2, &format!("image 2 ({})", image2.display()))?,
     );
     let matches = nearest_neighbours(&f1, &f2)?;
     let pixels = matches.pixels(&f1, &f2);
@@ -79,7 +83,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     };
     let input = Input {
         index: 0,
-        name: Some(format!("{} {}", name(&args.image1), name(&args.image2))),
+        name: Some(format!("{} {}", name(image1), name(image2))),
         scene: None,
         xs,
     };
@@ -96,10 +100,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
     let p = &pruned[0];
     let kept = p.mask.iter().filter(|&&m| m).count();
 
-    let images = json!([
-        args.image1.display().to_string(),
-        args.image2.display().to_string()
-    ]);
+    let images = json!([image1.display().to_string(), image2.display().to_string()]);
     let mut doc = json_doc(
         prune::header(&trained, &model, images),
         std::slice::from_ref(&input),
@@ -131,8 +132,8 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         Some(_) => {
             let title = title(&input, kept, &pose, args.ransac, guessed, &trained.file);
             Some(draw_matches(&MatchPicture {
-                image1: &args.image1,
-                image2: &args.image2,
+                image1,
+                image2,
                 matches: &pixels,
                 kept: &p.mask,
                 drawn: DRAWN,
@@ -141,10 +142,10 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
-    commit(&args.output, |tmp| write_json_value(tmp, &doc))?;
+    commit(output, |tmp| write_json_value(tmp, &doc))?;
     if let (Some(path), Some(png)) = (&args.draw, picture) {
         if let Err(e) = commit(path, |tmp| Ok(std::fs::write(tmp, &png)?)) {
-            let _ = std::fs::remove_file(&args.output);
+            let _ = std::fs::remove_file(output);
             return Err(e);
         }
     }
@@ -157,7 +158,7 @@ pub fn run(args: &MatchArgs) -> anyhow::Result<()> {
         "kept {kept} of {} matches; {}; wrote {}{drawn}",
         input.n(),
         describe(&pose, args.ransac),
-        args.output.display()
+        output.display()
     );
     Ok(())
 }

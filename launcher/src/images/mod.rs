@@ -27,9 +27,11 @@ pub struct MatchArgs {
     /// Run directory, checkpoint file, or exported `.safetensors` of the model.
     pub model: PathBuf,
     /// The first image.
-    pub image1: PathBuf,
+    #[arg(required_unless_present = "images")]
+    pub image1: Option<PathBuf>,
     /// The second image.
-    pub image2: PathBuf,
+    #[arg(required_unless_present = "images")]
+    pub image2: Option<PathBuf>,
     /// Without them, COLMAP's guess (focal 1.2 x the larger side, principal point at the centre).
     #[command(flatten)]
     pub cameras: crate::prune::Cameras,
@@ -37,11 +39,17 @@ pub struct MatchArgs {
     #[arg(long)]
     pub ransac: bool,
     /// Result file (`.json`): `prune`'s result for the pair, with the keypoints in pixels.
-    #[arg(long)]
-    pub output: PathBuf,
+    #[arg(long, required_unless_present = "images")]
+    pub output: Option<PathBuf>,
     /// Also draw the matches (`.png`): kept in green, a sample of the rejected in red.
     #[arg(long)]
     pub draw: Option<PathBuf>,
+    /// A folder of photographs (its image files, not its subfolders) into a COLMAP database
+    /// (`--database`) instead of two images into a result file.
+    #[arg(long, requires = "database", conflicts_with_all = ["image1", "image2", "output", "draw", "k1", "k2", "cameras"])]
+    pub images: Option<PathBuf>,
+    #[command(flatten)]
+    pub folder: crate::colmap::FolderArgs,
     /// Use the best checkpoint of a run directory instead of the latest.
     #[arg(long)]
     pub best: bool,
@@ -91,7 +99,10 @@ pub struct DumpArgs {
 
 #[cfg(feature = "vision")]
 pub fn run_match(args: &MatchArgs) -> anyhow::Result<()> {
-    matching::run(args)
+    match args.images {
+        Some(_) => crate::colmap::run_folder(args),
+        None => matching::run(args),
+    }
 }
 
 #[cfg(feature = "vision")]
@@ -110,7 +121,7 @@ pub fn run_dump(_: &DumpArgs) -> anyhow::Result<()> {
 }
 
 #[cfg(not(feature = "vision"))]
-fn no_vision(command: &str) -> anyhow::Error {
+pub(crate) fn no_vision(command: &str) -> anyhow::Error {
     anyhow::anyhow!(
         "`{command}` reads photographs through OpenCV, and this corrmoe-launch was built without it: \
          install libopencv-dev clang libclang-dev and build with `--features vision`"
@@ -119,7 +130,7 @@ fn no_vision(command: &str) -> anyhow::Error {
 
 #[cfg(feature = "vision")]
 impl SiftArgs {
-    fn sift(&self) -> corrmoe_vision::Sift {
+    pub(crate) fn sift(&self) -> corrmoe_vision::Sift {
         corrmoe_vision::Sift {
             features: self.features as usize,
             contrast_threshold: self.contrast_threshold,
