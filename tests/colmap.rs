@@ -510,13 +510,7 @@ fn a_folder_of_photographs_becomes_a_database_colmap_reconstructs_with_the_true_
     }
 
     // COLMAP reconstructs from the database alone, with the fixture's true relative poses.
-    let model_dir = mapper(&db, &images, dir.path());
-    let (registered, rot, dir_err) = pose_errors(&model_dir);
-    assert_eq!(registered, 3, "all three images registered");
-    assert!(
-        rot < POSE_TOLERANCE.0 && dir_err < POSE_TOLERANCE.1,
-        "relative poses off the truth: rotation {rot} deg, translation direction {dir_err} deg"
-    );
+    assert_reconstructs_the_truth(&db, &images, dir.path());
 }
 
 #[test]
@@ -582,7 +576,13 @@ fn a_database_colmap_made_is_pruned_in_place_and_reconstructs() {
         check_geometries(&after, 2) >= 2,
         "at least two pairs verified"
     );
-    let model_dir = mapper(&db, &images, dir.path());
+    assert_reconstructs_the_truth(&db, &images, dir.path());
+}
+
+/// `colmap mapper` on `db` registers all three coke frames, with relative poses within
+/// [`POSE_TOLERANCE`] of the fixture's.
+fn assert_reconstructs_the_truth(db: &Path, images: &Path, dir: &Path) {
+    let model_dir = mapper(db, images, dir);
     let (registered, rot, dir_err) = pose_errors(&model_dir);
     assert_eq!(registered, 3, "all three images registered");
     assert!(
