@@ -100,7 +100,7 @@ pub fn info(path: &Path, set: &[String]) -> anyhow::Result<()> {
         print!("{}", trained.config);
         return Ok(());
     }
-    let file = checkpoint::resolve(path, false).map_err(anyhow::Error::msg)?;
+    let file = checkpoint::resolve(path, false)?;
     let (state, model) = load_checkpoint_model(&file, &Device::flex())?;
     println!("checkpoint: {}", file.display());
     println!("iteration: {}", state.iteration);

@@ -142,7 +142,7 @@ pub fn run(
                 collective: Box::new(Solo),
                 stop,
             };
-            train(exp, opts).map(Some)
+            Ok(Some(train(exp, opts)?))
         }
         Mode::Spawn => {
             let _lock = (plan.node_rank == 0)
@@ -211,14 +211,12 @@ fn worker(
         _ => Transport::Tcp,
     };
     let collective = corrmoe_dist::connect(rendezvous, transport, timeout)?;
-    train(
-        &exp,
-        TrainOptions {
-            resume,
-            collective,
-            stop,
-        },
-    )
+    let options = TrainOptions {
+        resume,
+        collective,
+        stop,
+    };
+    Ok(train(&exp, options)?)
 }
 
 /// The worker's command line: the launcher's, less the flags that would make it a launcher.

@@ -22,6 +22,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
+use corrmoe_dist::DistError;
+use corrmoe_train::TrainError;
 
 #[derive(Parser)]
 #[command(
@@ -157,11 +159,14 @@ fn keep_freed_memory() {
 }
 
 /// A training error that a restart can cure: a peer died, hung or was slow (anything else, such as
-/// a configuration error or ranks out of step, would happen again).
+/// a configuration error or ranks out of step, would happen again). It comes from training
+/// (a [`TrainError`]) or from the launcher's own rendezvous (a [`DistError`]).
 fn restartable(e: &anyhow::Error) -> bool {
-    e.chain().any(|c| {
-        c.downcast_ref::<corrmoe_dist::DistError>()
-            .is_some_and(|d| d.is_transient())
+    e.chain().any(|c| match c.downcast_ref::<TrainError>() {
+        Some(t) => t.is_transient(),
+        None => c
+            .downcast_ref::<DistError>()
+            .is_some_and(DistError::is_transient),
     })
 }
 
@@ -202,5 +207,33 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rank 0 of a world whose peer died sees the dead socket inside training (a `TrainError`
+    /// under the launcher's context) or in its own rendezvous (a bare `DistError`): both restart;
+    /// a configuration error does not.
+    #[test]
+    fn a_dead_peer_restarts_wherever_it_surfaced_and_bad_input_does_not() {
+        let closed = || DistError::PeerClosed {
+            rank: 0,
+            peer: 1,
+            op: "all-reduce",
+        };
+        let in_training = anyhow::Error::from(TrainError::Context {
+            what: "iteration 9".into(),
+            source: Box::new(closed().into()),
+        })
+        .context("training failed");
+        assert!(restartable(&in_training));
+        assert!(restartable(
+            &anyhow::Error::from(closed()).context("rendezvous")
+        ));
+        let invalid = anyhow::Error::from(TrainError::Invalid("batch too small".into()));
+        assert!(!restartable(&invalid));
     }
 }

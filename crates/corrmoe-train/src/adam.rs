@@ -6,10 +6,10 @@
 //! device, which is CUDA in a CUDA build, even for a CPU run). The update is burn's `Adam`'s:
 //! `m / (1 - b1^t) / (sqrt(v / (1 - b2^t)) + eps)`.
 
-use anyhow::{Context, bail};
 use burn::prelude::*;
 
 use crate::device::to_host;
+use crate::error::{Context, Result, ensure};
 
 const BETA_1: f32 = 0.9;
 const BETA_2: f32 = 0.999;
@@ -68,7 +68,7 @@ impl Adam {
 
     /// The state as bytes: the step count, then both moments as little-endian f32 in bucket order
     /// (independent of the bucket size, so a resume may change `dist.bucket_mb`).
-    pub fn to_bytes(&self) -> anyhow::Result<Vec<u8>> {
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let mut out = self.time.to_le_bytes().to_vec();
         if let Some((m, v)) = &self.moments {
             for t in m.iter().chain(v) {
@@ -82,7 +82,7 @@ impl Adam {
 
     /// Replaces the state with that of [`Self::to_bytes`], for buckets of `sizes` elements, on
     /// `device`.
-    pub fn load(&mut self, bytes: &[u8], sizes: &[usize], device: &Device) -> anyhow::Result<()> {
+    pub fn load(&mut self, bytes: &[u8], sizes: &[usize], device: &Device) -> Result<()> {
         let (time, rest) = bytes.split_first_chunk::<8>().context("truncated")?;
         self.time = u64::from_le_bytes(*time);
         self.moments = None;
@@ -90,13 +90,12 @@ impl Adam {
             return Ok(());
         }
         let total: usize = sizes.iter().sum();
-        if rest.len() != 2 * 4 * total {
-            bail!(
-                "optimizer state holds {} values, the model has {} parameters (x2 moments)",
-                rest.len() / 4,
-                total
-            );
-        }
+        ensure!(
+            rest.len() == 2 * 4 * total,
+            "optimizer state holds {} values, the model has {} parameters (x2 moments)",
+            rest.len() / 4,
+            total
+        );
         let values: Vec<f32> = rest
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))

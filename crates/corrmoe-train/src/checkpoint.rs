@@ -33,6 +33,11 @@ pub enum CheckpointError {
     Corrupted { path: PathBuf },
     #[error("{path}: bad checkpoint header: {detail}")]
     Header { path: PathBuf, detail: String },
+    #[error(
+        "{path}: no checkpoint found (neither a checkpoint file nor a run directory with \
+         checkpoints/)"
+    )]
+    NotFound { path: PathBuf },
 }
 
 type Result<T> = std::result::Result<T, CheckpointError>;
@@ -220,7 +225,7 @@ impl Checkpoints {
 
 /// Resolve a user's path to a checkpoint file: the file itself, or a run directory (its latest
 /// rotating checkpoint, or `best` if asked).
-pub fn resolve(path: &Path, best: bool) -> std::result::Result<PathBuf, String> {
+pub fn resolve(path: &Path, best: bool) -> Result<PathBuf> {
     if path.is_file() {
         return Ok(path.to_path_buf());
     }
@@ -230,5 +235,7 @@ pub fn resolve(path: &Path, best: bool) -> std::result::Result<PathBuf, String> 
     } else {
         ck.latest()
     };
-    found.ok_or_else(|| format!("{}: no checkpoint found (neither a checkpoint file nor a run directory with checkpoints/)", path.display()))
+    found.ok_or_else(|| CheckpointError::NotFound {
+        path: path.to_path_buf(),
+    })
 }

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 
 use crate::checkpoint::Checkpoints;
+use crate::error::Result;
 use crate::session::Session;
 
 pub struct Checkpointer {
@@ -24,7 +25,7 @@ impl Checkpointer {
         }
     }
 
-    pub fn save_if_due(&mut self, s: &mut Session, stop: bool) -> anyhow::Result<()> {
+    pub fn save_if_due(&mut self, s: &mut Session, stop: bool) -> Result<()> {
         if !s.due(self.every) && !stop {
             return Ok(());
         }
@@ -43,7 +44,7 @@ impl Checkpointer {
     }
 
     /// On rank 0 after a validation: `metric` better than the best so far writes `best.corrmoe`.
-    pub fn keep_if_best(&mut self, s: &mut Session, metric: f64) -> anyhow::Result<()> {
+    pub fn keep_if_best(&mut self, s: &mut Session, metric: f64) -> Result<()> {
         if s.state().best.is_some_and(|(best, _)| metric <= best) {
             return Ok(());
         }

@@ -1,16 +1,18 @@
 //! From the configuration's device string to a burn device.
 
-use burn::prelude::Device;
+use burn::prelude::{Device, Int, Tensor};
 use corrmoe_config::DeviceSpec;
 
+use crate::error::{Result, TrainError};
+
 /// `cpu` is burn's flex backend; `cuda:i` and `wgpu` need builds with those features.
-pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
+pub fn device(spec: &DeviceSpec) -> Result<Device> {
     match spec {
         DeviceSpec::Cpu => Ok(Device::flex()),
         #[cfg(feature = "cuda")]
         DeviceSpec::Cuda(i) => {
             let gpus = corrmoe_dist::visible_gpus();
-            anyhow::ensure!(
+            crate::error::ensure!(
                 *i < gpus,
                 "run.device = \"cuda:{i}\" but this machine has {gpus} CUDA devices{}; pass \
                  `--device cpu` to run on the CPU",
@@ -24,10 +26,10 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
             Ok(Device::cuda(*i))
         }
         #[cfg(not(feature = "cuda"))]
-        DeviceSpec::Cuda(i) => anyhow::bail!(
+        DeviceSpec::Cuda(i) => Err(TrainError::Invalid(format!(
             "run.device = \"cuda:{i}\" but this corrmoe was built without CUDA support; \
              rebuild with `--features cuda` or pass `--device cpu`"
-        ),
+        ))),
         // wgpu's own choice of adapter; `CUBECL_WGPU_DEFAULT_DEVICE=Cpu` picks lavapipe
         #[cfg(feature = "wgpu")]
         DeviceSpec::Wgpu => {
@@ -35,9 +37,9 @@ pub fn device(spec: &DeviceSpec) -> anyhow::Result<Device> {
             Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
         }
         #[cfg(not(feature = "wgpu"))]
-        DeviceSpec::Wgpu => anyhow::bail!(
-            "run.device = \"wgpu\" but this corrmoe was built without the `wgpu` feature"
-        ),
+        DeviceSpec::Wgpu => Err(TrainError::Invalid(
+            "run.device = \"wgpu\" but this corrmoe was built without the `wgpu` feature".into(),
+        )),
     }
 }
 
@@ -76,6 +78,15 @@ pub fn configure_cubecl<T>(
 }
 
 pub use corrmoe_dist::to_host;
+
+/// An integer tensor's values on the host (the network's indices and expert choices): one
+/// read-back from the device.
+pub fn indices_to_host<const D: usize>(t: Tensor<D, Int>) -> Result<Vec<i64>> {
+    t.into_data()
+        .convert::<i64>()
+        .try_into_vec()
+        .map_err(TrainError::Indices)
+}
 
 #[cfg(all(test, any(feature = "cuda", feature = "wgpu")))]
 mod tests {

@@ -13,7 +13,6 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail, ensure};
 use burn::prelude::*;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use corrmoe_config::Experiment;
@@ -22,6 +21,7 @@ use safetensors::tensor::TensorView;
 use safetensors::{Dtype, SafeTensors};
 
 use crate::checkpoint;
+use crate::error::{Context, Result, TrainError, ensure};
 use crate::inspect::load_checkpoint_model;
 
 /// Metadata key of the resolved experiment TOML.
@@ -31,25 +31,19 @@ pub const ITERATION_KEY: &str = "corrmoe.iteration";
 
 /// The safetensors bytes of `model`, with `config` (resolved TOML) and `iteration` (where known)
 /// as metadata.
-pub fn to_safetensors(
-    model: &CorrMoe,
-    config: &str,
-    iteration: Option<u64>,
-) -> anyhow::Result<Vec<u8>> {
+pub fn to_safetensors(model: &CorrMoe, config: &str, iteration: Option<u64>) -> Result<Vec<u8>> {
     let mut store = SafetensorsStore::from_bytes(None).metadata(CONFIG_KEY, config);
     if let Some(i) = iteration {
         store = store.metadata(ITERATION_KEY, i.to_string());
     }
     model
         .save_into(&mut store)
-        .map_err(|e| anyhow::anyhow!("collecting the model's tensors: {e}"))?;
-    store
-        .get_bytes()
-        .map_err(|e| anyhow::anyhow!("serialising safetensors: {e}"))
+        .context("collecting the model's tensors")?;
+    store.get_bytes().context("serialising safetensors")
 }
 
 /// The same safetensors file with every f32 tensor stored as f16 (round to nearest), metadata kept.
-pub fn to_f16(bytes: &[u8]) -> anyhow::Result<Vec<u8>> {
+pub fn to_f16(bytes: &[u8]) -> Result<Vec<u8>> {
     convert(bytes, Dtype::F32, Dtype::F16, |b| {
         half::f16::from_f32(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .to_le_bytes()
@@ -58,7 +52,7 @@ pub fn to_f16(bytes: &[u8]) -> anyhow::Result<Vec<u8>> {
 }
 
 /// f16 tensors widened to f32 (exactly), for the store that loads burn's f32 parameters.
-fn widen_f16(bytes: &[u8]) -> anyhow::Result<Vec<u8>> {
+fn widen_f16(bytes: &[u8]) -> Result<Vec<u8>> {
     convert(bytes, Dtype::F16, Dtype::F32, |b| {
         half::f16::from_le_bytes([b[0], b[1]])
             .to_f32()
@@ -73,7 +67,7 @@ fn convert(
     from: Dtype,
     to: Dtype,
     element: impl Fn(&[u8]) -> Vec<u8>,
-) -> anyhow::Result<Vec<u8>> {
+) -> Result<Vec<u8>> {
     let (_, header) = SafeTensors::read_metadata(bytes).context("not a safetensors file")?;
     let file = SafeTensors::deserialize(bytes).context("not a safetensors file")?;
     let width = from.bitsize() / 8;
@@ -111,11 +105,7 @@ pub struct TrainedModel {
 
 /// Builds the network `bytes` (safetensors) describe and loads its tensors; `file` labels errors.
 /// Every tensor of the network must be present with its shape, and no other tensor may be.
-pub fn from_safetensors(
-    bytes: Vec<u8>,
-    file: &Path,
-    device: &Device,
-) -> anyhow::Result<TrainedModel> {
+pub fn from_safetensors(bytes: Vec<u8>, file: &Path, device: &Device) -> Result<TrainedModel> {
     let f = file.display();
     let (_, header) = SafeTensors::read_metadata(&bytes)
         .with_context(|| format!("{f}: not a safetensors file"))?;
@@ -149,17 +139,18 @@ pub fn from_safetensors(
     let mut store = SafetensorsStore::from_bytes(Some(bytes))
         .validate(false)
         .allow_partial(true);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| anyhow::anyhow!("{f}: {e}"))?;
+    let result = model.load_from(&mut store).with_context(|| f.to_string())?;
     if let Some(e) = result.errors.first() {
-        bail!("{f}: {e} ({} problems in all)", result.errors.len());
+        let all = result.errors.len();
+        return Err(TrainError::Invalid(format!(
+            "{f}: {e} ({all} problems in all)"
+        )));
     }
     if let Some((path, _)) = result.missing.first() {
-        bail!(
-            "{f}: no tensor `{path}` ({} missing in all)",
-            result.missing.len()
-        );
+        let all = result.missing.len();
+        return Err(TrainError::Invalid(format!(
+            "{f}: no tensor `{path}` ({all} missing in all)"
+        )));
     }
     ensure!(
         result.unused.is_empty(),
@@ -177,12 +168,12 @@ pub fn from_safetensors(
 
 /// A `.safetensors` file, a checkpoint file, or a run directory (its latest checkpoint, or
 /// `best`), built on `device`.
-pub fn load_trained(path: &Path, best: bool, device: &Device) -> anyhow::Result<TrainedModel> {
+pub fn load_trained(path: &Path, best: bool, device: &Device) -> Result<TrainedModel> {
     if path.extension().is_some_and(|e| e == "safetensors") {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = std::fs::read(path).map_err(TrainError::io("reading", path))?;
         return from_safetensors(bytes, path, device);
     }
-    let file = checkpoint::resolve(path, best).map_err(anyhow::Error::msg)?;
+    let file = checkpoint::resolve(path, best)?;
     let (state, model) = load_checkpoint_model(&file, device)?;
     let experiment = Experiment::from_toml_str(&state.config)
         .with_context(|| format!("{}: stored configuration", file.display()))?;
@@ -278,7 +269,7 @@ mod tests {
         let err = from_safetensors(bytes, Path::new("m.safetensors"), &Device::flex())
             .err()
             .unwrap();
-        let text = format!("{err:#}");
+        let text = err.to_string();
         assert!(
             text.starts_with("m.safetensors: Shape mismatch for '"),
             "{text}"
@@ -293,6 +284,6 @@ mod tests {
         )
         .err()
         .unwrap();
-        assert!(format!("{err:#}").contains(CONFIG_KEY), "{err:#}");
+        assert!(err.to_string().contains(CONFIG_KEY), "{err}");
     }
 }

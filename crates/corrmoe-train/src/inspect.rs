@@ -3,20 +3,17 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use burn::prelude::*;
 use corrmoe_config::Experiment;
 use corrmoe_model::CorrMoe;
 
 use crate::checkpoint;
 pub use crate::digest::{param_digest, param_values};
+use crate::error::{Context, Result};
 use crate::state::{TrainerState, load_model};
 
 /// The trainer state and the model of a checkpoint file, built on `device`.
-pub fn load_checkpoint_model(
-    file: &Path,
-    device: &Device,
-) -> anyhow::Result<(TrainerState, CorrMoe)> {
+pub fn load_checkpoint_model(file: &Path, device: &Device) -> Result<(TrainerState, CorrMoe)> {
     let ck = checkpoint::load::<TrainerState>(file)?;
     let exp = Experiment::from_toml_str(&ck.state.config)
         .with_context(|| format!("{}: stored configuration", file.display()))?;

@@ -5,9 +5,10 @@
 //! checkpointing and metrics and keeps only the order of a step.
 //!
 //! The modules form layers, each importing only those below it:
-//! - [`checkpoint`] (the file format), [`state`] (what a checkpoint's header and model section
-//!   hold) and [`digest`] (of a model's parameters) at the bottom, with the numerics ([`step`],
-//!   [`loss`], [`adam`], [`grads`], [`schedule`], [`eval`], ...);
+//! - [`checkpoint`] (the file format), [`error`] (the crate's error type), [`state`] (what a
+//!   checkpoint's header and model section hold) and [`digest`] (of a model's parameters) at the
+//!   bottom, with the numerics ([`step`], [`loss`], [`adam`], [`grads`], [`schedule`], [`eval`],
+//!   ...);
 //! - [`inspect`] and [`export`] (trained models from checkpoints and safetensors) above them;
 //! - [`session`]: a run's state and its start, resume, step and snapshot;
 //! - the loop's components, each on the session (and the layers below), never on one another:
@@ -19,6 +20,7 @@ pub mod checkpoint;
 pub mod checkpointer;
 pub mod device;
 pub mod digest;
+pub mod error;
 pub mod eval;
 pub mod export;
 pub mod grads;
@@ -38,4 +40,5 @@ pub mod tensorboard;
 pub mod trainer;
 pub mod validator;
 
+pub use error::{Result, TrainError};
 pub use trainer::{Resume, TrainOptions, TrainOutcome, train};

@@ -6,7 +6,8 @@ use std::time::Duration;
 
 use burn::prelude::*;
 
-use crate::device::to_host;
+use crate::device::{indices_to_host, to_host};
+use crate::error::Result;
 use crate::loss::Loss;
 use crate::progress::{Progress, Step};
 use crate::session::{Session, Stepped};
@@ -24,7 +25,7 @@ pub struct StepLogger {
 
 impl StepLogger {
     /// `val_metrics`: the tags of the validation metrics, for TensorBoard's HParams tab.
-    pub fn new(s: &Session, val_metrics: &[&str]) -> anyhow::Result<Self> {
+    pub fn new(s: &Session, val_metrics: &[&str]) -> Result<Self> {
         let exp = s.exp();
         let tb = if s.rank() == 0 {
             let mut tb = Tensorboard::new(exp.run.dir.join("tb"))?;
@@ -52,7 +53,7 @@ impl StepLogger {
 
     /// After every step: the progress bar; every `log_every` steps (and the last) a log line and
     /// TensorBoard.
-    pub fn log(&mut self, s: &Session, stepped: &Stepped) -> anyhow::Result<()> {
+    pub fn log(&mut self, s: &Session, stepped: &Stepped) -> Result<()> {
         let (it, r) = (s.state().iteration, &stepped.report);
         if !r.applied && s.rank() == 0 {
             tracing::warn!(
@@ -96,7 +97,7 @@ impl StepLogger {
 }
 
 /// Every loss term (one read-back).
-fn losses(tb: &mut Tensorboard, step: u64, loss: &Loss) -> anyhow::Result<()> {
+fn losses(tb: &mut Tensorboard, step: u64, loss: &Loss) -> Result<()> {
     let mut terms: Vec<Tensor<1>> = loss
         .classification
         .iter()
@@ -121,15 +122,10 @@ fn expert_usage(
     step: u64,
     routing: &[Tensor<3, Int>],
     experts: usize,
-) -> anyhow::Result<()> {
+) -> Result<()> {
     let layers = routing.len() / 2;
     for (l, sel) in routing.iter().enumerate() {
-        let ids: Vec<i64> = sel
-            .clone()
-            .into_data()
-            .convert::<i64>()
-            .try_into_vec()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let ids = indices_to_host(sel.clone())?;
         let mut counts = vec![0usize; experts];
         for &i in &ids {
             counts[i as usize] += 1;

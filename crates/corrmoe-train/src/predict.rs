@@ -9,19 +9,13 @@ use corrmoe_geometry::refine_essential;
 use corrmoe_model::eight_point::solver_weights;
 use corrmoe_model::{CorrMoe, PmixNoise};
 
-use crate::device::to_host;
+use crate::device::{indices_to_host, to_host};
+use crate::error::Result;
 use crate::eval::{Prediction, split_points};
 
 /// The Cauchy loss scale's floor of [`Refine::Sampson`], in calibrated coordinates (well below
 /// any keypoint's localisation error; it only keeps the scale finite on exact data).
 const REFINE_FLOOR: f64 = 1e-7;
-
-fn host_int(t: Tensor<2, Int>) -> anyhow::Result<Vec<i64>> {
-    t.into_data()
-        .convert::<i64>()
-        .try_into_vec()
-        .map_err(|e| anyhow::anyhow!("reading indices back from the device: {e:?}"))
-}
 
 /// One pair's result from [`predict_pairs`].
 pub struct PairPrediction {
@@ -40,13 +34,13 @@ pub fn predict_pairs(
     b: usize,
     n: usize,
     device: &Device,
-) -> anyhow::Result<Vec<PairPrediction>> {
+) -> Result<Vec<PairPrediction>> {
     let host = (model.refine != Refine::None).then(|| xs.clone());
     let xs = Tensor::<3>::from_data(TensorData::new(xs, [b, n, 4]), device);
     let out = model.forward(xs, None, &PmixNoise::off());
     let [idx1, idx2] = out.kept;
     let solver = to_host(solver_weights(out.w2))?;
-    let kept = host_int(idx1.gather(1, idx2))?;
+    let kept = indices_to_host(idx1.gather(1, idx2))?;
     let e = to_host(out.e_hat)?;
     let y = to_host(out.y_hat)?;
     let n2 = kept.len() / b;
@@ -98,7 +92,7 @@ pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction
 }
 
 /// One pair (a batch of one): what `eval` scores.
-pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> anyhow::Result<Prediction> {
+pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> Result<Prediction> {
     let mut out = predict_pairs(model, batch.xs.clone(), 1, batch.n, device)?;
     Ok(out.remove(0).prediction)
 }

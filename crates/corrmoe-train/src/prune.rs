@@ -4,13 +4,13 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::Context;
 use burn::prelude::*;
 use corrmoe_config::EvalConfig;
 use corrmoe_geometry::Pose;
 use corrmoe_model::CorrMoe;
 use nalgebra::Matrix3;
 
+use crate::error::{Context, Result};
 use crate::eval;
 use crate::predict::predict_pairs;
 
@@ -62,7 +62,7 @@ pub fn prune(
     ransac: bool,
     batch: usize,
     device: &Device,
-) -> anyhow::Result<Vec<Pruned>> {
+) -> Result<Vec<Pruned>> {
     let mut by_n: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
     for (i, p) in pairs.iter().enumerate() {
         by_n.entry(p.n()).or_default().push(i);
@@ -85,14 +85,16 @@ pub fn prune(
                 let y_hat = pred.prediction.y_hat;
                 let pose_mask = eval::predicted_inliers(&y_hat, cfg.pose_threshold);
                 let pose = eval::direct_pose(&e, &p1, &p2, &pose_mask);
-                let ransac = ransac.then(|| {
-                    // eval's default seed: the same pose as `eval --ransac`
-                    let seed = eval::pair_seed(0, p.index);
-                    let params = eval::ransac_params(cfg, p.intrinsics.as_ref(), seed)
-                        .with_context(|| p.label())?;
-                    anyhow::Ok(eval::ransac_pose(&p1, &p2, &pose_mask, &params))
-                });
-                let ransac = ransac.transpose()?;
+                let ransac = match ransac {
+                    true => {
+                        // eval's default seed: the same pose as `eval --ransac`
+                        let seed = eval::pair_seed(0, p.index);
+                        let params = eval::ransac_params(cfg, p.intrinsics.as_ref(), seed)
+                            .with_context(|| p.label())?;
+                        Some(eval::ransac_pose(&p1, &p2, &pose_mask, &params))
+                    }
+                    false => None,
+                };
                 out[i] = Some(Pruned {
                     mask: eval::predicted_inliers(&y_hat, cfg.inlier_threshold),
                     weights: pred.weights,

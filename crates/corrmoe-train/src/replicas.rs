@@ -1,13 +1,12 @@
 //! `dist.check_params_every`: every rank compares the digest of its parameters (running
 //! statistics included) with rank 0's, and all stop together when a replica has diverged.
 
-use anyhow::bail;
-
 use crate::digest::param_digest;
+use crate::error::{Result, TrainError};
 use crate::session::Session;
 
 /// When due, the comparison; an error names the first rank whose parameters differ.
-pub fn check_replicas(s: &mut Session) -> anyhow::Result<()> {
+pub fn check_replicas(s: &mut Session) -> Result<()> {
     let (every, iteration) = (s.exp().dist.check_params_every, s.state().iteration);
     if every == 0 || s.world() == 1 || iteration % every != 0 {
         return Ok(());
@@ -21,10 +20,10 @@ pub fn check_replicas(s: &mut Session) -> anyhow::Result<()> {
         .map(|r| collective.broadcast_bytes(r, vec![same]).map(|v| v[0]))
         .collect::<Result<_, _>>()?;
     if let Some(bad) = verdicts.iter().position(|&v| v == 0) {
-        bail!(
-            "iteration {iteration}: the parameters of rank {bad} differ from rank 0's \
-             (dist.check_params_every); replicas have diverged"
-        );
+        return Err(TrainError::Diverged {
+            iteration,
+            rank: bad,
+        });
     }
     if s.rank() == 0 {
         tracing::info!(

@@ -9,7 +9,7 @@ use std::fs::{File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, Write};
 use std::path::Path;
 
-use anyhow::{Context, bail};
+use crate::error::{Result, TrainError};
 
 /// The lock file's name inside a run directory.
 pub const LOCK_FILE: &str = "run.lock";
@@ -25,9 +25,8 @@ pub struct RunLock {
 
 impl RunLock {
     /// Takes `dir`'s lock (creating the directory), or fails naming the process that holds it.
-    pub fn acquire(dir: &Path) -> anyhow::Result<RunLock> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("creating run directory {}", dir.display()))?;
+    pub fn acquire(dir: &Path) -> Result<RunLock> {
+        std::fs::create_dir_all(dir).map_err(TrainError::io("creating run directory", dir))?;
         let path = dir.join(LOCK_FILE);
         let mut file = OpenOptions::new()
             .read(true)
@@ -35,7 +34,7 @@ impl RunLock {
             .create(true)
             .truncate(false)
             .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
+            .map_err(TrainError::io("opening", &path))?;
         match file.try_lock() {
             Ok(()) => {
                 let me = format!(
@@ -45,7 +44,7 @@ impl RunLock {
                 );
                 file.set_len(0)
                     .and_then(|()| file.write_all(me.as_bytes()))
-                    .with_context(|| format!("writing {}", path.display()))?;
+                    .map_err(TrainError::io("writing", &path))?;
                 Ok(RunLock { _file: file })
             }
             Err(TryLockError::WouldBlock) => {
@@ -57,15 +56,12 @@ impl RunLock {
                     "" => "another process".to_string(),
                     h => h.to_string(),
                 };
-                bail!(
-                    "{}: run directory is in use by {holder} ({LOCK_FILE} is locked); wait for \
-                     that run to end or stop it, or choose another run.dir",
-                    dir.display()
-                )
+                Err(TrainError::Locked {
+                    dir: dir.to_path_buf(),
+                    holder,
+                })
             }
-            Err(TryLockError::Error(e)) => {
-                Err(e).with_context(|| format!("locking {}", path.display()))
-            }
+            Err(TryLockError::Error(e)) => Err(TrainError::io("locking", &path)(e)),
         }
     }
 }

@@ -7,7 +7,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use anyhow::{Context, bail, ensure};
 use burn::module::Module;
 use burn::prelude::*;
 use corrmoe_config::{DataSource, Experiment, Split, model_diff};
@@ -20,6 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::checkpoint::{self, Checkpoints};
 use crate::device::device;
 use crate::digest::param_digest;
+use crate::error::{Context, Result, TrainError, ensure};
 use crate::export::load_trained;
 use crate::schedule::{PmixSchedule, learning_rate};
 use crate::state::{RngState, TrainerState, load_model};
@@ -56,17 +56,19 @@ fn rank_streams(seed: u64, world: usize) -> Vec<RngState> {
 }
 
 /// The data a split of this experiment reads.
-fn source(exp: &Experiment, split: Split) -> anyhow::Result<Option<Source>> {
+fn source(exp: &Experiment, split: Split) -> Result<Option<Source>> {
     let min = min_points(&exp.model);
     match exp.data.source {
         DataSource::Dump => match exp.data.dump_path(split)? {
             Some(path) => match Source::dump(path, min) {
-                Err(corrmoe_data::DataError::NotFound { file }) => bail!(
-                    "{} (set by {}): no such file; make one from a COLMAP model or posed images \
+                Err(corrmoe_data::DataError::NotFound { file }) => {
+                    Err(TrainError::Invalid(format!(
+                        "{} (set by {}): no such file; make one from a COLMAP model or posed images \
                      with `corrmoe-launch dump`, or train on synthetic pairs (data.source = \"synthetic\")",
-                    file.display(),
-                    split.key()
-                ),
+                        file.display(),
+                        split.key()
+                    )))
+                }
                 source => Ok(Some(source?)),
             },
             None => Ok(None),
@@ -129,7 +131,7 @@ impl Session {
         resume: Resume,
         collective: Box<dyn Collective>,
         stop: Arc<AtomicBool>,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self> {
         let (rank, world) = (collective.rank(), collective.world_size());
         let t = &exp.train;
         let resolved = exp.to_toml();
@@ -179,12 +181,19 @@ impl Session {
             model = load_model(model, section, path)?;
             adam = Some(match (ck.section("adam"), ck.section("optimizer")) {
                 (Some(adam), _) => adam.to_vec(),
-                (None, Some(_)) => bail!(
-                    "{}: holds burn's optimizer record, not corrmoe's Adam state, and cannot be \
-                     resumed; start a new run",
-                    path.display()
-                ),
-                (None, None) => bail!("{}: checkpoint has no optimizer state", path.display()),
+                (None, Some(_)) => {
+                    return Err(TrainError::Invalid(format!(
+                        "{}: holds burn's optimizer record, not corrmoe's Adam state, and cannot \
+                         be resumed; start a new run",
+                        path.display()
+                    )));
+                }
+                (None, None) => {
+                    return Err(TrainError::Invalid(format!(
+                        "{}: checkpoint has no optimizer state",
+                        path.display()
+                    )));
+                }
             });
             state = ck.state;
             if state.rng.len() != world {
@@ -298,7 +307,7 @@ impl Session {
     }
 
     /// The data `split` of this run's experiment reads.
-    pub fn source(&self, split: Split) -> anyhow::Result<Option<Source>> {
+    pub fn source(&self, split: Split) -> Result<Option<Source>> {
         source(&self.exp, split)
     }
 
@@ -310,7 +319,7 @@ impl Session {
     }
 
     /// One training step on the next batch, under the schedules of this iteration.
-    pub fn step(&mut self) -> anyhow::Result<Stepped> {
+    pub fn step(&mut self) -> Result<Stepped> {
         let epoch = self.loader.state().epoch;
         let batch = self.loader.next().context("the data loader stopped")??;
         let p_mix = self.schedule.probability(epoch);
@@ -351,11 +360,12 @@ impl Session {
     }
 
     /// Every rank's RNG position reaches rank 0, which writes them all (every rank calls it).
-    pub fn gather_rng_states(&mut self) -> anyhow::Result<()> {
+    pub fn gather_rng_states(&mut self) -> Result<()> {
         if self.world == 1 {
             return Ok(());
         }
-        let mine = serde_json::to_vec(&self.state.rng[self.rank])?;
+        let mine = serde_json::to_vec(&self.state.rng[self.rank])
+            .context("serialising this rank's rng state")?;
         for r in 0..self.world {
             let bytes = if r == self.rank {
                 mine.clone()
@@ -374,7 +384,7 @@ impl Session {
     }
 
     /// The checkpoint sections: the model (running statistics included) and Adam's state.
-    pub fn sections(&self) -> anyhow::Result<Vec<(&'static str, Vec<u8>)>> {
+    pub fn sections(&self) -> Result<Vec<(&'static str, Vec<u8>)>> {
         let model = self
             .model
             .valid()
@@ -390,25 +400,19 @@ impl Session {
 
 /// A resume or a start from `train.init` must build the network `saved` (read from `path`) was
 /// trained with.
-fn same_model(saved: &Experiment, exp: &Experiment, path: &Path) -> anyhow::Result<()> {
+fn same_model(saved: &Experiment, exp: &Experiment, path: &Path) -> Result<()> {
     let diff = model_diff(&saved.model, &exp.model);
-    if !diff.is_empty() {
-        bail!(
-            "{}: holds another model than the experiment's; keys that differ: {}",
-            path.display(),
-            diff.join(", ")
-        );
-    }
+    ensure!(
+        diff.is_empty(),
+        "{}: holds another model than the experiment's; keys that differ: {}",
+        path.display(),
+        diff.join(", ")
+    );
     Ok(())
 }
 
 /// The weights `train.init` names, for the experiment's network on `device` (with gradients).
-fn initial_weights(
-    path: &Path,
-    exp: &Experiment,
-    device: &Device,
-    rank: usize,
-) -> anyhow::Result<CorrMoe> {
+fn initial_weights(path: &Path, exp: &Experiment, device: &Device, rank: usize) -> Result<CorrMoe> {
     let context = || format!("train.init = {:?}", path.display().to_string());
     let device = device.clone().autodiff();
     let trained = load_trained(path, false, &device).with_context(context)?;
@@ -441,28 +445,26 @@ fn prepare_run_dir(
     exp: &Experiment,
     resume: bool,
     rank: usize,
-) -> anyhow::Result<()> {
+) -> Result<()> {
     let cfg_path = dir.join("config.resolved.toml");
-    if !resume && Checkpoints::new(dir, 1).latest().is_some() {
-        bail!(
-            "{}: holds checkpoints of an earlier run; pass --resume to continue it or choose another run.dir",
-            dir.display()
-        );
-    }
+    ensure!(
+        resume || Checkpoints::new(dir, 1).latest().is_none(),
+        "{}: holds checkpoints of an earlier run; pass --resume to continue it or choose another run.dir",
+        dir.display()
+    );
     if rank != 0 {
         return Ok(());
     }
-    std::fs::create_dir_all(dir)
-        .with_context(|| format!("creating run directory {}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(TrainError::io("creating run directory", dir))?;
     if resume && cfg_path.is_file() {
-        let text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("reading {}", cfg_path.display()))?;
+        let text =
+            std::fs::read_to_string(&cfg_path).map_err(TrainError::io("reading", &cfg_path))?;
         let saved =
             Experiment::from_toml_str(&text).with_context(|| format!("{}", cfg_path.display()))?;
         same_model(&saved, exp, &cfg_path)?;
         return Ok(());
     }
     corrmoe_data::write_atomic(&cfg_path, resolved.as_bytes())
-        .with_context(|| format!("writing {}", cfg_path.display()))?;
+        .map_err(TrainError::io("writing", &cfg_path))?;
     Ok(())
 }

@@ -4,7 +4,6 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use burn::module::Module;
 use burn::store::ModuleRecord;
 use burn::tensor::Bytes;
@@ -13,6 +12,8 @@ use corrmoe_model::CorrMoe;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+use crate::error::{Context, Result};
 
 /// What a checkpoint's header holds besides the model and optimizer records.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -43,7 +44,7 @@ impl RngState {
             word_pos: rng.get_word_pos().to_string(),
         }
     }
-    pub(crate) fn restore(&self) -> anyhow::Result<ChaCha8Rng> {
+    pub(crate) fn restore(&self) -> Result<ChaCha8Rng> {
         let mut rng = ChaCha8Rng::from_seed(self.seed);
         rng.set_word_pos(
             self.word_pos
@@ -55,7 +56,7 @@ impl RngState {
 }
 
 /// Apply a model section of a checkpoint.
-pub fn load_model(model: CorrMoe, bytes: &[u8], path: &Path) -> anyhow::Result<CorrMoe> {
+pub fn load_model(model: CorrMoe, bytes: &[u8], path: &Path) -> Result<CorrMoe> {
     let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
         .with_context(|| format!("{}: model record", path.display()))?;
     model

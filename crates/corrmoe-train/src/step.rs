@@ -3,7 +3,6 @@
 //! the loss and the stop request), the finiteness check and Adam. One read-back from the device
 //! per step.
 
-use anyhow::Context;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use corrmoe_config::Experiment;
@@ -13,6 +12,7 @@ use corrmoe_model::{Choices, CorrMoe, Output, PmixNoise};
 
 use crate::adam::Adam;
 use crate::device::to_host;
+use crate::error::{Context, Result};
 use crate::grads::{Buckets, squared_norm};
 use crate::loss::{Loss, LossConfig};
 
@@ -116,7 +116,7 @@ impl TrainStep {
         lr: f64,
         stop: bool,
         collective: &mut dyn Collective,
-    ) -> anyhow::Result<(CorrMoe, StepReport)> {
+    ) -> Result<(CorrMoe, StepReport)> {
         let grads = self.gradients(&model, batch, noise, iteration, None);
         self.update(model, grads, lr, stop, collective)
     }
@@ -130,7 +130,7 @@ impl TrainStep {
         lr: f64,
         stop: bool,
         collective: &mut dyn Collective,
-    ) -> anyhow::Result<(CorrMoe, StepReport)> {
+    ) -> Result<(CorrMoe, StepReport)> {
         let Gradients {
             out,
             loss: terms,
@@ -186,12 +186,12 @@ impl TrainStep {
     }
 
     /// Adam's state, for a checkpoint.
-    pub fn optimizer_bytes(&self) -> anyhow::Result<Vec<u8>> {
+    pub fn optimizer_bytes(&self) -> Result<Vec<u8>> {
         self.adam.to_bytes()
     }
 
     /// Adam's state from a checkpoint, on this step's device.
-    pub fn restore_optimizer(&mut self, bytes: &[u8]) -> anyhow::Result<()> {
+    pub fn restore_optimizer(&mut self, bytes: &[u8]) -> Result<()> {
         self.adam
             .load(bytes, &self.buckets.sizes(), &self.device)
             .context("optimizer state")

@@ -16,9 +16,10 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
 
-use anyhow::{Context, Result};
 use prost::Message;
 use serde::Serialize;
+
+use crate::error::{Context, Result, TrainError};
 
 use proto::{
     DT_FLOAT, DT_STRING, Dim, Event, Experiment, HParamInfo, HParamsData, HParamsPluginData,
@@ -57,7 +58,7 @@ impl Tensorboard {
         static COUNTER: AtomicU64 = AtomicU64::new(0);
         let dir = dir.as_ref();
         fs::create_dir_all(dir)
-            .with_context(|| format!("creating the TensorBoard directory {}", dir.display()))?;
+            .map_err(TrainError::io("creating the TensorBoard directory", dir))?;
         let host: String = gethostname::gethostname()
             .to_string_lossy()
             .chars()
@@ -81,7 +82,7 @@ impl Tensorboard {
             .write(true)
             .create_new(true)
             .open(&path)
-            .with_context(|| format!("creating the TensorBoard event file {}", path.display()))?;
+            .map_err(TrainError::io("creating the TensorBoard event file", &path))?;
         let mut tb = Self {
             path,
             writer: BufWriter::new(file),
@@ -207,21 +208,18 @@ impl Tensorboard {
     /// write error, naming the file; once one happened, every later call reports that logging
     /// to this file has stopped.
     pub fn flush(&mut self) -> Result<()> {
+        let writing = TrainError::io("writing the TensorBoard event file", &self.path);
         if let Some(e) = self.error.take() {
-            return Err(e).with_context(|| {
-                format!("writing the TensorBoard event file {}", self.path.display())
-            });
+            return Err(writing(e));
         }
         if self.failed {
-            anyhow::bail!(
-                "TensorBoard event file {}: logging stopped after an earlier write error",
-                self.path.display()
-            );
+            return Err(TrainError::LoggingStopped {
+                path: self.path.clone(),
+            });
         }
         let flushed = self.writer.flush();
         self.failed = flushed.is_err();
-        flushed
-            .with_context(|| format!("writing the TensorBoard event file {}", self.path.display()))
+        flushed.map_err(writing)
     }
 
     /// An hparams plugin record at step 0. TensorBoard reads these as tensor time series, so

@@ -11,6 +11,7 @@ use corrmoe_config::Experiment;
 use corrmoe_dist::Collective;
 
 use crate::checkpointer::Checkpointer;
+use crate::error::Result;
 use crate::logger::StepLogger;
 use crate::replicas::check_replicas;
 pub use crate::session::Resume;
@@ -37,7 +38,7 @@ pub struct TrainOutcome {
 
 /// Run (or resume) the training described by `exp`; returns after the last iteration or after a
 /// requested stop, each with a checkpoint written.
-pub fn train(exp: &Experiment, opts: TrainOptions) -> anyhow::Result<TrainOutcome> {
+pub fn train(exp: &Experiment, opts: TrainOptions) -> Result<TrainOutcome> {
     let mut s = Session::start(exp, opts.resume, opts.collective, opts.stop)?;
     let mut logger = StepLogger::new(&s, &VAL_METRICS.map(|(tag, _)| tag))?;
     let validator = Validator::new(&s)?;

@@ -7,12 +7,12 @@
 use std::io::Write;
 use std::path::Path;
 
-use anyhow::Context;
 use burn::module::Module;
 use corrmoe_config::{SelectMetric, Split};
 use corrmoe_data::{EvalPairs, Source};
 use corrmoe_geometry::MetricsSummary;
 
+use crate::error::{Result, TrainError};
 use crate::eval::{Evaluation, evaluate};
 use crate::predict::predict;
 use crate::progress::Progress;
@@ -26,7 +26,7 @@ pub struct Validator {
 }
 
 impl Validator {
-    pub fn new(s: &Session) -> anyhow::Result<Self> {
+    pub fn new(s: &Session) -> Result<Self> {
         let exp = s.exp();
         Ok(Self {
             pairs: s.source(Split::Val)?,
@@ -43,7 +43,7 @@ impl Validator {
         s: &mut Session,
         tb: Option<&mut Tensorboard>,
         progress: &Progress,
-    ) -> anyhow::Result<Option<f64>> {
+    ) -> Result<Option<f64>> {
         let it = s.state().iteration;
         if !s.due(self.every) {
             return Ok(None);
@@ -107,7 +107,7 @@ pub const VAL_METRICS: [(&str, ValMetric); 9] = [
 /// A metric's value in a validation pass.
 pub type ValMetric = fn(&MetricsSummary) -> Option<f64>;
 
-fn scalars(tb: &mut Tensorboard, step: u64, e: &Evaluation) -> anyhow::Result<()> {
+fn scalars(tb: &mut Tensorboard, step: u64, e: &Evaluation) -> Result<()> {
     for (tag, metric) in VAL_METRICS {
         if let Some(v) = metric(&e.direct.overall) {
             tb.scalar(tag, step, v);
@@ -124,7 +124,7 @@ fn record(
     e: &Evaluation,
     metric: f64,
     iterations_per_second: f64,
-) -> anyhow::Result<String> {
+) -> Result<String> {
     let o = &e.direct.overall;
     let line = serde_json::json!({
         "iteration": step,
@@ -137,8 +137,8 @@ fn record(
         .create(true)
         .append(true)
         .open(&path)
-        .with_context(|| format!("{}", path.display()))?;
-    writeln!(f, "{line}").with_context(|| format!("{}", path.display()))?;
+        .map_err(TrainError::io("opening", &path))?;
+    writeln!(f, "{line}").map_err(TrainError::io("writing", &path))?;
     Ok(format!(
         "validation @ {step}: AUC@5/10/20 {:.2}/{:.2}/{:.2} | mAP@5/10/20 {:.2}/{:.2}/{:.2} | F1 {:.2}",
         o.auc[0],

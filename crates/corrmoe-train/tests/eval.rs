@@ -12,6 +12,7 @@ use corrmoe_train::eval::{
     BASELINE, Evaluation, Prediction, evaluate, pair_seed, ransac_baseline, ransac_params,
 };
 use corrmoe_train::predict::refine;
+use corrmoe_train::{Result, TrainError};
 use nalgebra::{Matrix3, Vector3};
 use serde_json::Value;
 
@@ -39,13 +40,18 @@ fn points(b: &Batch) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
         .unzip()
 }
 
+/// An error and its causes, as the launcher prints them.
+fn as_printed(e: TrainError) -> String {
+    format!("{:#}", anyhow::Error::from(e))
+}
+
 /// The GT essential matrix and the distances under it.
-fn gt_predictor(b: &Batch) -> anyhow::Result<Prediction> {
+fn gt_predictor(b: &Batch) -> Result<Prediction> {
     let p = gt(b);
     Prediction::from_essential(b, &essential_from_pose(&p.r, &p.t))
 }
 
-fn gt_item(item: &EvalItem) -> anyhow::Result<Prediction> {
+fn gt_item(item: &EvalItem) -> Result<Prediction> {
     gt_predictor(&item.batch)
 }
 
@@ -143,7 +149,7 @@ fn pixel_thresholds_need_intrinsics_and_normalised_ones_do_not() {
     let source = || EvalPairs::new(Source::memory(pairs.clone(), 8).unwrap(), 2).unwrap();
     let cfg = EvalConfig::default();
     let err = evaluate(source(), &cfg, None, |item| ransac_baseline(item, &cfg, 0)).unwrap_err();
-    let msg = format!("{err:#}");
+    let msg = as_printed(err);
     assert!(
         msg.contains("pair 0") && msg.contains("eval.ransac_protocol = \"normalised\""),
         "{msg}"
@@ -198,7 +204,7 @@ fn gt_essential_gives_zero_pose_error_and_perfect_labels() {
 /// What the network's direct path makes of perfect weights: the model's own weighted eight-point
 /// solver, with weight only on the correspondences labelled `y < threshold`, then `Ê`'s
 /// distances for all N.
-fn weights_on_labels(b: &Batch, threshold: f64, solver: EightPoint) -> anyhow::Result<Prediction> {
+fn weights_on_labels(b: &Batch, threshold: f64, solver: EightPoint) -> Result<Prediction> {
     use burn::prelude::{Device, Tensor, TensorData};
     let device = Device::flex();
     let x = Tensor::<3>::from_data(TensorData::new(b.xs.clone(), [1, b.n, 4]), &device);
@@ -339,17 +345,19 @@ fn errors_name_the_pair() {
         Ok(p)
     })
     .unwrap_err();
-    let msg = format!("{err:#}");
+    let msg = as_printed(err);
     assert!(msg.contains("evaluation pair 0 (seed1/pair0)"), "{msg}");
     assert!(msg.contains("49 distances for 50"), "{msg}");
 
     let err = evaluate(synthetic_pairs(3, 50, 1), &cfg, None, |item: &EvalItem| {
         let b = &item.batch;
-        anyhow::ensure!(b.indices[0] != 2, "model blew up");
+        if b.indices[0] == 2 {
+            return Err(TrainError::Invalid("model blew up".into()));
+        }
         gt_predictor(b)
     })
     .unwrap_err();
-    let msg = format!("{err:#}");
+    let msg = as_printed(err);
     assert!(
         msg.contains("predicting evaluation pair 2") && msg.contains("model blew up"),
         "{msg}"
@@ -452,7 +460,7 @@ fn json_has_the_required_keys_and_is_written_atomically() {
 
     // An unwritable destination (its parent is a file) is an error naming it; nothing is left.
     let bad = path.join("eval.json");
-    let msg = format!("{:#}", ev.write_json(&bad).unwrap_err());
+    let msg = as_printed(ev.write_json(&bad).unwrap_err());
     assert!(msg.contains(&bad.display().to_string()), "{msg}");
     let count = std::fs::read_dir(dir.path()).unwrap().count();
     assert_eq!(count, 1);

@@ -432,6 +432,6 @@ fn an_unusable_directory_is_an_error_naming_it() {
     let file = dir.path().join("not-a-dir");
     std::fs::write(&file, "x").unwrap();
     let logdir = file.join("tb");
-    let msg = format!("{:#}", Tensorboard::new(&logdir).err().unwrap());
+    let msg = Tensorboard::new(&logdir).err().unwrap().to_string();
     assert!(msg.contains(&logdir.display().to_string()), "{msg}");
 }

@@ -399,7 +399,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         })
         .collect();
     let pruning = timed("prune", args, log.as_ref(), &meter, (), |(), _| {
-        corrmoe_train::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain).map(drop)
+        corrmoe_train::prune::prune(&eval_model, &pairs, &exp.eval, false, b, &plain)?;
+        Ok(())
     })?;
     let prune_ms = median(pruning.ms);
     let prune_pairs_s = b as f64 * 1e3 / prune_ms;

@@ -3,9 +3,8 @@
 use std::fs;
 use std::path::Path;
 
-use anyhow::{Context, Result};
-
 use super::Evaluation;
+use crate::error::{Context, Result, TrainError};
 
 impl Evaluation {
     /// Writes the JSON atomically: a temporary file in the same directory, fsync, rename over
@@ -17,14 +16,14 @@ impl Evaluation {
             serde_json::to_string_pretty(self).context("serialising the evaluation result")?;
         text.push('\n');
         corrmoe_data::write_atomic(path, text.as_bytes())
-            .with_context(|| format!("writing the evaluation result to {}", path.display()))
+            .map_err(TrainError::io("writing the evaluation result to", path))
     }
 
     /// Reads a result written by [`Self::write_json`].
     pub fn read_json(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let text = fs::read_to_string(path)
-            .with_context(|| format!("reading the evaluation result {}", path.display()))?;
+            .map_err(TrainError::io("reading the evaluation result", path))?;
         serde_json::from_str(&text)
             .with_context(|| format!("parsing the evaluation result {}", path.display()))
     }

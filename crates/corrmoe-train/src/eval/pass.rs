@@ -1,13 +1,14 @@
 //! The evaluation pass: every pair predicted, its poses recovered and scored, the metrics
 //! accumulated overall and per scene.
 
-use anyhow::{Context, Result, ensure};
 use corrmoe_config::EvalConfig;
 use corrmoe_data::{Batch, EvalItem};
 use corrmoe_geometry::{
     MetricsAccumulator, Pose, PrecisionRecall, THRESHOLDS_DEG, pose_error, precision_recall,
 };
 use nalgebra::{Matrix3, Vector3};
+
+use crate::error::{Context, Result, ensure};
 
 use super::{
     Evaluation, PairPose, PairResult, PathMetrics, Points, Prediction, direct_pose, pair_seed,

@@ -1,11 +1,12 @@
 //! The two pose paths (spec §6.3a and b), the robust estimator's settings, seeds and names, and
 //! the classical baseline on all matches.
 
-use anyhow::{Context, Result};
 use corrmoe_config::{EightPoint, EvalConfig, ModelConfig, RansacProtocol, Refine};
 use corrmoe_data::EvalItem;
 use corrmoe_geometry::{Pose, RansacParams, estimate_essential, pixel_threshold, recover_pose};
 use nalgebra::Matrix3;
+
+use crate::error::{Context, Result};
 
 use super::Points;
 use super::Prediction;

@@ -1,9 +1,10 @@
 //! What a method predicts for one pair, and the point lists the pose paths read.
 
-use anyhow::Result;
 use corrmoe_data::Batch;
 use corrmoe_geometry::sym_epipolar_distance;
 use nalgebra::Matrix3;
+
+use crate::error::Result;
 
 use super::pass::points;
 
