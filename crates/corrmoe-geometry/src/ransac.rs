@@ -6,8 +6,8 @@
 //! (the test OpenCV's `findEssentialMat` applies) and it lies in front of both cameras; inliers
 //! cost their squared distance, every other point `threshold²`. Hypotheses are verified on the
 //! points in a random order with Capel's bail-out test (a model whose inlier count on a prefix is
-//! far below the best model's rate is dropped early). Each minimal model that beats the best
-//! minimal model so far is locally optimised: Levenberg–Marquardt over the pose on the Sampson
+//! far below the best model's rate is dropped early). Each minimal model with a lower cost or
+//! more inliers than every minimal model before it is locally optimised: Levenberg–Marquardt over the pose on the Sampson
 //! residuals with a loss truncated at the threshold, from the points within √5 × threshold
 //! ([`crate::refine`]); the optimised model replaces the best if it scores better. After the
 //! sampling the best model is optimised once more, then refined on its inliers with a Cauchy loss
@@ -89,6 +89,20 @@ struct Score {
     inliers: usize,
 }
 
+/// What a model must beat to be worth scoring in full.
+#[derive(Debug, Clone, Copy)]
+enum Bar {
+    None,
+    /// A lower cost than this model's: to replace the best model.
+    Cost(Score),
+    /// A lower cost than `cost` or more inliers than `inliers` (the lowest cost and the most
+    /// inliers of the minimal models so far): to be locally optimised. PoseLib optimises every
+    /// minimal model with more inliers than those before it; on the held-out bird (a tenth of
+    /// the matches inliers) taking either criterion gains about 1 AUC@5 over the cost alone
+    /// (README: The robust estimator).
+    CostOrInliers(Score),
+}
+
 /// A pose hypothesis and its essential matrix `[t]x R`.
 #[derive(Debug, Clone, Copy)]
 struct Model {
@@ -136,15 +150,18 @@ impl Data {
         in_front(&m.pose, a, b, MIN_DEPTH).then(|| r2 / den)
     }
 
-    /// Full MSAC score, or `None` as soon as the model cannot beat `best` (cost bound, or the
-    /// bail-out test on the inlier rate of a prefix, 3σ below the best model's rate).
-    fn score(&self, m: &Model, best: Option<Score>) -> Option<Score> {
+    /// Full MSAC score if the model clears `bar`, `None` as soon as it cannot (the cost and
+    /// inlier bounds, or the bail-out test on the inlier rate of a prefix, 3σ below the bar's
+    /// rate).
+    fn score(&self, m: &Model, bar: Bar) -> Option<Score> {
         let thr2 = self.thr2;
         let n = self.p.len();
-        let (bound, rate) = match best {
-            Some(b) => (b.cost, b.inliers as f64 / n as f64),
-            None => (f64::INFINITY, 0.0),
+        let (bound, most, rate) = match bar {
+            Bar::None => (f64::INFINITY, None, 0.0),
+            Bar::Cost(b) => (b.cost, None, b.inliers as f64 / n as f64),
+            Bar::CostOrInliers(b) => (b.cost, Some(b.inliers), b.inliers as f64 / n as f64),
         };
+        let clears = |cost: f64, inl: usize| cost < bound || most.is_some_and(|b| inl > b);
         let mut cost = 0.0;
         let mut inl = 0usize;
         let mut checkpoint = 32;
@@ -158,7 +175,8 @@ impl Data {
             }
             if k + 1 == checkpoint {
                 checkpoint *= 2;
-                if cost >= bound {
+                // The cost only grows; the inliers reach at most those so far plus the rest.
+                if !clears(cost, inl + n - k - 1) {
                     return None;
                 }
                 let m = (k + 1) as f64;
@@ -168,7 +186,7 @@ impl Data {
                 }
             }
         }
-        (cost < bound).then_some(Score { cost, inliers: inl })
+        clears(cost, inl).then_some(Score { cost, inliers: inl })
     }
 
     /// The points within `thr2` of the model and in front of both cameras.
@@ -246,7 +264,8 @@ pub fn estimate_essential(
     let lo = params.local_optimization;
 
     let mut best: Option<(Model, Score)> = None;
-    // The best minimal model's score: a minimal model that beats it is worth optimising.
+    // The lowest cost and the most inliers of the minimal models so far: a minimal model that
+    // beats either is worth optimising.
     let mut best_minimal: Option<Score> = None;
     let mut limit = params.max_iterations as f64;
     let mut iterations = 0;
@@ -266,8 +285,11 @@ pub fn estimate_essential(
         }
         let mut candidate = None;
         for m in &models {
-            if let Some(s) = data.score(m, best_minimal) {
-                best_minimal = Some(s);
+            if let Some(s) = data.score(m, best_minimal.map_or(Bar::None, Bar::CostOrInliers)) {
+                best_minimal = Some(best_minimal.map_or(s, |b| Score {
+                    cost: b.cost.min(s.cost),
+                    inliers: b.inliers.max(s.inliers),
+                }));
                 candidate = Some((*m, s));
             }
         }
@@ -279,7 +301,7 @@ pub fn estimate_essential(
         }
         if lo
             && let Some(o) = data.local_optimize(&m)
-            && let Some(so) = data.score(&o, best.map(|b| b.1))
+            && let Some(so) = data.score(&o, best.map_or(Bar::None, |b| Bar::Cost(b.1)))
         {
             best = Some((o, so));
         }
@@ -289,7 +311,7 @@ pub fn estimate_essential(
     let (mut m, s) = best.ok_or(GeometryError::NoModel)?;
     if lo {
         if let Some(o) = data.local_optimize(&m)
-            && data.score(&o, Some(s)).is_some()
+            && data.score(&o, Bar::Cost(s)).is_some()
         {
             m = o;
         }
@@ -327,4 +349,70 @@ pub fn estimate_pose(
 ) -> Result<RecoveredPose, GeometryError> {
     let est = estimate_essential(pts1, pts2, params)?;
     recover_pose(&est.e, pts1, pts2, Some(&est.inliers))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Rotation3, Vector3};
+
+    /// Points of a scene seen from the identity and from `pose`, every fourth one's match
+    /// replaced by a random point (spread over the order, as the bail-out test expects).
+    fn data(pose: &Pose, n: usize) -> Data {
+        let mut state = 7u64;
+        let mut uniform = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let p = (0..n)
+            .map(|k| {
+                let x = Vector3::new(uniform(), uniform(), 4.0 + uniform());
+                let y = pose.r * x + pose.t;
+                let second = if k % 4 == 0 {
+                    [uniform(), uniform()]
+                } else {
+                    [y.x / y.z, y.y / y.z]
+                };
+                [x.x / x.z, x.y / x.z, second[0], second[1]]
+            })
+            .collect();
+        Data {
+            p,
+            order: (0..n).collect(),
+            thr2: 1e-6,
+        }
+    }
+
+    /// A model with more inliers than the bar but a higher cost clears the bar for local
+    /// optimisation and not the one for replacing the best model; one with neither clears none.
+    #[test]
+    fn a_model_with_more_inliers_is_optimised_though_it_costs_more() {
+        let pose = Pose {
+            r: *Rotation3::from_euler_angles(0.02, -0.05, 0.01).matrix(),
+            t: Vector3::new(1.0, 0.1, 0.0).normalize(),
+        };
+        let d = data(&pose, 200);
+        let s = d.score(&Model::new(pose), Bar::None).expect("no bar");
+        assert_eq!(s.inliers, 150);
+        let fewer_but_cheaper = Score {
+            cost: s.cost - 1e-9,
+            inliers: s.inliers - 1,
+        };
+        assert!(
+            d.score(&Model::new(pose), Bar::Cost(fewer_but_cheaper))
+                .is_none()
+        );
+        let beaten = d.score(&Model::new(pose), Bar::CostOrInliers(fewer_but_cheaper));
+        assert_eq!(beaten.map(|b| b.inliers), Some(150));
+        let better_on_both = Score {
+            cost: s.cost - 1e-9,
+            inliers: s.inliers,
+        };
+        assert!(
+            d.score(&Model::new(pose), Bar::CostOrInliers(better_on_both))
+                .is_none()
+        );
+    }
 }
