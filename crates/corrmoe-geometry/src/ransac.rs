@@ -98,8 +98,8 @@ enum Bar {
     /// A lower cost than `cost` or more inliers than `inliers` (the lowest cost and the most
     /// inliers of the minimal models so far): to be locally optimised. PoseLib optimises every
     /// minimal model with more inliers than those before it; on the held-out bird (a tenth of
-    /// the matches inliers) taking either criterion gains about 1 AUC@5 over the cost alone
-    /// (README: The robust estimator).
+    /// the matches inliers) taking either criterion gains 0.5/1.2/1.9 AUC@5/10/20 over the cost
+    /// alone (README: The robust estimator).
     CostOrInliers(Score),
 }
 
