@@ -7,12 +7,12 @@
 //! cost their squared distance, every other point `threshold²`. Hypotheses are verified on the
 //! points in a random order with Capel's bail-out test (a model whose inlier count on a prefix is
 //! far below the best model's rate is dropped early). Each minimal model with a lower cost or
-//! more inliers than every minimal model before it is locally optimised: Levenberg–Marquardt over the pose on the Sampson
-//! residuals with a loss truncated at the threshold, from the points within √5 × threshold
-//! ([`crate::refine`]); the optimised model replaces the best if it scores better. After the
-//! sampling the best model is optimised once more, then refined on its inliers with a Cauchy loss
-//! whose scale follows their residuals ([`crate::refine_essential`]'s rounds), so that stray
-//! outliers inside the threshold barely pull. The local optimisation's design and defaults are
+//! more inliers than every minimal model before it is locally optimised: Levenberg–Marquardt
+//! over the pose on the Sampson residuals with a loss truncated at the threshold, from the points
+//! within √5 × threshold ([`crate::refine`]); the optimised model replaces the best if it scores
+//! better. After the sampling the best model is optimised once more, then refined on its inliers
+//! with a Cauchy loss whose scale follows their residuals ([`crate::refine_essential`]'s rounds),
+//! so that stray outliers inside the threshold barely pull. The local optimisation's design and defaults are
 //! PoseLib's (Larsson et al.); the README measures what each part adds.
 
 use nalgebra::Matrix3;
