@@ -1,7 +1,7 @@
 //! Robust relative pose: LO-MSAC over the five-point solver, scored with cheirality.
 //!
-//! Every essential matrix of a minimal sample becomes the poses of its four decompositions that
-//! put all five sample points in front of both cameras (usually one). A pose is scored by MSAC on
+//! Every essential matrix of a minimal sample becomes the pose of its decomposition that puts the
+//! sample's first point in front of both cameras (one in general). A pose is scored by MSAC on
 //! the Sampson distance: a point is an inlier when its Sampson distance is at most `threshold`
 //! (the test OpenCV's `findEssentialMat` applies) and it lies in front of both cameras; inliers
 //! cost their squared distance, every other point `threshold²`. Hypotheses are verified on the
@@ -208,11 +208,15 @@ impl Data {
     }
 }
 
-/// The poses of the decompositions of `e` that put every sample point in front of both cameras.
-fn sample_poses(e: &Matrix3<f64>, s1: &[[f64; 2]], s2: &[[f64; 2]], out: &mut Vec<Model>) {
+/// The poses of the decompositions of `e` that put the sample point `(x1, x2)` in front of both
+/// cameras. One point, not the whole sample: where few matches are inliers nearly every sample
+/// holds an outlier, and an outlier that lies behind the cameras under every decomposition would
+/// drop the sample's model, which local optimisation may still carry to the truth (held-out bird,
+/// seeds 0-1: AUC@5/10/20 10.3/25.4/44.3 against 9.3/22.9/41.1 at 4 px, README).
+fn sample_poses(e: &Matrix3<f64>, x1: [f64; 2], x2: [f64; 2], out: &mut Vec<Model>) {
     for (r, t) in decompose_essential(e) {
         let pose = Pose { r, t };
-        if s1.iter().zip(s2).all(|(a, b)| in_front(&pose, *a, *b, 0.0)) {
+        if in_front(&pose, x1, x2, 0.0) {
             out.push(Model::new(pose));
         }
     }
@@ -281,7 +285,7 @@ pub fn estimate_essential(
         }
         models.clear();
         for e in essential_five_point(&s1, &s2) {
-            sample_poses(&e, &s1, &s2, &mut models);
+            sample_poses(&e, s1[0], s2[0], &mut models);
         }
         let mut candidate = None;
         for m in &models {
@@ -383,6 +387,42 @@ mod tests {
             order: (0..n).collect(),
             thr2: 1e-6,
         }
+    }
+
+    /// A sample whose outlier lies behind the cameras under the true pose still yields the true
+    /// pose: the decompositions are chosen by the first point alone.
+    #[test]
+    fn a_sample_with_a_point_behind_the_cameras_keeps_its_true_pose() {
+        let truth = Pose {
+            r: *Rotation3::from_euler_angles(0.03, 0.2, -0.05).matrix(),
+            t: Vector3::new(-0.9, 0.2, 0.1).normalize(),
+        };
+        let project = |x: Vector3<f64>| {
+            let y = truth.r * x + truth.t;
+            ([x.x / x.z, x.y / x.z], [y.x / y.z, y.y / y.z])
+        };
+        let (mut s1, mut s2): (Vec<_>, Vec<_>) = [
+            Vector3::new(0.1, 0.2, 4.0),
+            Vector3::new(-0.3, 0.1, 5.0),
+            Vector3::new(0.2, -0.4, 3.5),
+            Vector3::new(-0.1, -0.2, 4.5),
+        ]
+        .into_iter()
+        .map(project)
+        .unzip();
+        // An outlier consistent with the epipolar geometry but behind both cameras.
+        let (a, b) = project(Vector3::new(0.3, 0.1, -4.0));
+        s1.push(a);
+        s2.push(b);
+        assert!(!in_front(&truth, s1[4], s2[4], 0.0));
+        let mut models = Vec::new();
+        sample_poses(&Model::new(truth).e, s1[0], s2[0], &mut models);
+        assert!(
+            models
+                .iter()
+                .any(|m| (m.pose.r - truth.r).norm() < 1e-9 && (m.pose.t - truth.t).norm() < 1e-9),
+            "{models:?}"
+        );
     }
 
     /// A model with more inliers than the bar but a higher cost clears the bar for local
