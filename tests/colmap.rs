@@ -27,8 +27,11 @@ const K_COKE_COLMAP: &str =
 const PAIR_ID_FACTOR: i64 = 2_147_483_647;
 /// The most rotation and translation-direction error (degrees) of a relative pose. The frames are
 /// 3-8 degrees apart with a short baseline and the camera's distortion is left out; COLMAP's own
-/// extraction, matching and verification on them (PINHOLE camera, mapper as below) reach 14.0
-/// and 21.8 degrees, corrmoe's folder path 1.1 and 17.8, `prune-database` 5.5 and 15.9.
+/// extraction, matching and verification on them (PINHOLE camera, mapper as below) reached 14.0
+/// and 21.8 degrees (one run); with the shipped model, mapper seeds 0-2, corrmoe's folder path
+/// 1.2-2.0 and 17.3-18.5, `prune-database` 5.3-5.4 and 15.7-15.7. The mapper is not repeatable
+/// from run to run (two threads): one run of `prune-database`'s database at seed 0 gave 17.4 and
+/// 135.0.
 const POSE_TOLERANCE: (f64, f64) = (8.0, 25.0);
 
 fn s(p: &Path) -> &str {
@@ -67,7 +70,8 @@ fn colmap(args: &[&str]) -> String {
 
 /// `colmap mapper` with settings for three close frames (a small initial triangulation angle,
 /// a model of three images kept), then the model as text.
-fn mapper(db: &Path, images: &Path, out: &Path) -> PathBuf {
+fn mapper(db: &Path, images: &Path, out: &Path, seed: u32) -> PathBuf {
+    let out = out.join(format!("seed-{seed}"));
     let sparse = out.join("sparse");
     std::fs::create_dir_all(&sparse).unwrap();
     colmap(&[
@@ -90,6 +94,8 @@ fn mapper(db: &Path, images: &Path, out: &Path) -> PathBuf {
         "0",
         "--Mapper.num_threads",
         "2",
+        "--random_seed",
+        &seed.to_string(),
     ]);
     let text = out.join("text");
     std::fs::create_dir_all(&text).unwrap();
@@ -688,14 +694,22 @@ fn a_database_colmap_made_is_pruned_in_place_and_reconstructs() {
 }
 
 /// `colmap mapper` on `db` registers all three coke frames, with relative poses within
-/// [`POSE_TOLERANCE`] of the fixture's.
+/// [`POSE_TOLERANCE`] of the fixture's, for at least two of the mapper's seeds 0-2: on three
+/// frames and a few hundred matches one seed's RANSAC can settle elsewhere.
 fn assert_reconstructs_the_truth(db: &Path, images: &Path, dir: &Path) {
-    let model_dir = mapper(db, images, dir);
-    let (registered, rot, dir_err) = pose_errors(&model_dir);
-    assert_eq!(registered, 3, "all three images registered");
+    let runs: Vec<(usize, f64, f64)> = (0..3)
+        .map(|seed| pose_errors(&mapper(db, images, dir, seed)))
+        .collect();
+    eprintln!("mapper seeds 0-2: (registered, rotation, translation direction) {runs:?}");
+    let good = runs
+        .iter()
+        .filter(|(registered, rot, dir_err)| {
+            *registered == 3 && *rot < POSE_TOLERANCE.0 && *dir_err < POSE_TOLERANCE.1
+        })
+        .count();
     assert!(
-        rot < POSE_TOLERANCE.0 && dir_err < POSE_TOLERANCE.1,
-        "relative poses off the truth: rotation {rot} deg, translation direction {dir_err} deg"
+        good >= 2,
+        "relative poses off the truth or images unregistered, mapper seeds 0-2: {runs:?}"
     );
 }
 
