@@ -174,14 +174,17 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
       tar -C /tmp/pt -cf - config.resolved.toml metrics.jsonl tb "checkpoints/$last" | split -b 15M - "$OUT/pt.tar.part-" ;;
     real)
       # experiments/real-finetune.toml on the GPU: the shipped model fine-tuned on the real scenes
-      # (tools/data/regenerate.sh; carried slim as .device/data/ by tools/device/slim_dump.py),
+      # (tools/data/regenerate.sh; carried slim, optionally xz-compressed, as .device/data/ by
+      # tools/device/slim_dump.py),
       # the checkpoint chosen by the held-out scene. The launcher's SIGTERM at the time limit
-      # writes a checkpoint; the best weights and the validation log come back.
+      # writes a checkpoint; the best weights and the validation log come back. REAL_ARGS: more
+      # launcher arguments (e.g. "--set data.n=600" for a dump slimmed to 600 correspondences).
+      for f in .device/data/*.hdf5.xz; do [ -f "$f" ] && xz -d -T0 "$f"; done
       rm -rf /tmp/rf
       timeout ${REAL_LIMIT:-300} $BIN experiments/real-finetune.toml --device cuda --nproc-per-node 1 \
         --set 'run.dir="/tmp/rf"' --set 'data.train=".device/data/real-train.hdf5"' \
         --set 'data.val=".device/data/real-val.hdf5"' --set train.iterations=${REAL_ITERS:-3000} \
-        2>&1 | tee "$OUT/real.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
+        ${REAL_ARGS:-} 2>&1 | tee "$OUT/real.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
       cp /tmp/rf/metrics.jsonl "$OUT/real-metrics.jsonl"
       $BIN export /tmp/rf --best --out "$OUT/real-best.safetensors" 2>&1 | tail -2 ;;
     nccl-test)

@@ -16,6 +16,9 @@ pub enum GeometryError {
     /// The input matrix or points contain NaN or infinity.
     #[error("non-finite input")]
     NonFinite,
+    /// A weight is negative or not finite.
+    #[error("weight {index} is {value}; weights are finite and non-negative")]
+    InvalidWeight { index: usize, value: f64 },
     /// No model could be found (every sample was degenerate).
     #[error("no model found")]
     NoModel,

@@ -11,6 +11,7 @@ pub mod essential;
 pub mod metrics;
 mod poly;
 pub mod pose;
+mod prosac;
 pub mod ransac;
 pub mod refine;
 pub mod solvers;
@@ -28,7 +29,8 @@ pub use pose::{
     recover_pose_with_threshold, rotation_error_deg, translation_error_deg, triangulate,
 };
 pub use ransac::{
-    EssentialEstimate, RansacParams, estimate_essential, estimate_pose, pixel_threshold,
+    EssentialEstimate, RansacParams, estimate_essential, estimate_essential_weighted,
+    estimate_pose, pixel_threshold,
 };
 pub use refine::refine_essential;
 pub use solvers::{essential_eight_point, essential_five_point, project_to_essential};

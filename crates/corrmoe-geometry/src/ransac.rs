@@ -14,6 +14,10 @@
 //! with a Cauchy loss whose scale follows their residuals ([`crate::refine_essential`]'s rounds),
 //! so that stray outliers inside the threshold barely pull. The local optimisation's design and defaults are
 //! PoseLib's (Larsson et al.); the README measures what each part adds.
+//!
+//! [`estimate_essential_weighted`] takes a weight per point (a network's): minimal samples come
+//! from PROSAC's sampler over the points ranked by weight ([`crate::prosac`]), and the local
+//! optimisation and final refinement weigh each residual by it.
 
 use nalgebra::Matrix3;
 use rand::SeedableRng;
@@ -25,6 +29,7 @@ use crate::GeometryError;
 use crate::distance::sampson_residual;
 use crate::essential::{decompose_essential, essential_from_pose};
 use crate::pose::{Pose, RecoveredPose, in_front, recover_pose};
+use crate::prosac::Prosac;
 use crate::refine::{Loss, refine_pose, refine_pose_adaptive};
 use crate::solvers::essential_five_point;
 
@@ -129,6 +134,8 @@ struct Data {
     /// `order[k]` = input index of `p[k]`.
     order: Vec<usize>,
     thr2: f64,
+    /// Each point's weight in the local optimisation and final refinement.
+    w: Vec<f64>,
 }
 
 fn split(q: &[f64; 4]) -> ([f64; 2], [f64; 2]) {
@@ -189,22 +196,22 @@ impl Data {
         clears(cost, inl).then_some(Score { cost, inliers: inl })
     }
 
-    /// The points within `thr2` of the model and in front of both cameras.
-    fn inliers(&self, m: &Model, thr2: f64) -> Vec<[f64; 4]> {
+    /// The points within `thr2` of the model and in front of both cameras, with their weights.
+    fn inliers(&self, m: &Model, thr2: f64) -> (Vec<[f64; 4]>, Vec<f64>) {
         self.p
             .iter()
-            .filter(|q| self.inlier_distance(m, q, thr2).is_some())
-            .copied()
-            .collect()
+            .zip(&self.w)
+            .filter(|(q, _)| self.inlier_distance(m, q, thr2).is_some())
+            .map(|(q, w)| (*q, *w))
+            .unzip()
     }
 
     /// Local optimisation: 25 LM steps with the loss truncated at the threshold, from the points
     /// within √5 × threshold; `None` with six or fewer of them.
     fn local_optimize(&self, m: &Model) -> Option<Model> {
-        let pts = self.inliers(m, 5.0 * self.thr2);
+        let (pts, w) = self.inliers(m, 5.0 * self.thr2);
         let loss = Loss::Truncated(self.thr2.sqrt());
-        (pts.len() > 5)
-            .then(|| Model::new(refine_pose(&m.pose, &pts, &vec![1.0; pts.len()], loss, 25)))
+        (pts.len() > 5).then(|| Model::new(refine_pose(&m.pose, &pts, &w, loss, 25)))
     }
 }
 
@@ -233,11 +240,68 @@ fn iterations_needed(confidence: f64, inlier_ratio: f64, sample: i32) -> f64 {
     ((1.0 - confidence).ln() / (1.0 - w).ln()).max(0.0)
 }
 
+/// Where minimal samples come from.
+enum Sampler {
+    /// Five points uniformly at random.
+    Uniform,
+    /// PROSAC over the points ranked by quality; `rank[r]` = position in [`Data::p`] of the
+    /// `r`-th best point.
+    Prosac { sampler: Prosac, rank: Vec<usize> },
+}
+
+impl Sampler {
+    /// The positions in [`Data::p`] of the next minimal sample of the `n` points.
+    fn draw(&mut self, rng: &mut ChaCha8Rng, n: usize, out: &mut Vec<usize>) {
+        match self {
+            Sampler::Uniform => {
+                out.clear();
+                out.extend(rand::seq::index::sample(rng, n, 5));
+            }
+            Sampler::Prosac { sampler, rank } => {
+                sampler.draw(rng, out);
+                for r in out.iter_mut() {
+                    *r = rank[*r];
+                }
+            }
+        }
+    }
+}
+
 /// Robustly estimates the relative pose of calibrated correspondences (LO-MSAC + 5-point, see
 /// the module docs).
 pub fn estimate_essential(
     pts1: &[[f64; 2]],
     pts2: &[[f64; 2]],
+    params: &RansacParams,
+) -> Result<EssentialEstimate, GeometryError> {
+    estimate(pts1, pts2, None, params)
+}
+
+/// [`estimate_essential`] guided by a weight per correspondence (a network's solver weights):
+/// minimal samples are drawn by PROSAC from the highest weights first, the pool growing to all
+/// points by `params.max_iterations` samples, and the local optimisation and final refinement
+/// weigh each residual by its weight relative to the largest, at least [`WEIGHT_FLOOR`].
+/// Scoring and stopping are [`estimate_essential`]'s. On the held-out bird, a model's kept
+/// matches at 3 px, seeds 0-7, AUC@5/10/20: 30.2/52.6/72.0 against 25.7/47.5/67.5 unguided;
+/// the weighted optimisation alone 29.6/51.1/70.7 (README: The robust estimator).
+pub fn estimate_essential_weighted(
+    pts1: &[[f64; 2]],
+    pts2: &[[f64; 2]],
+    weights: &[f64],
+    params: &RansacParams,
+) -> Result<EssentialEstimate, GeometryError> {
+    estimate(pts1, pts2, Some(weights), params)
+}
+
+/// The least relative weight of a point in [`estimate_essential_weighted`]'s optimisation, so
+/// that a match the network gave no weight still counts when it fits (bird, seeds 0-7, AUC@5:
+/// floor 0 29.6, 0.01 30.5, 0.05 30.2, 0.1 29.2).
+pub const WEIGHT_FLOOR: f64 = 0.05;
+
+fn estimate(
+    pts1: &[[f64; 2]],
+    pts2: &[[f64; 2]],
+    weights: Option<&[f64]>,
     params: &RansacParams,
 ) -> Result<EssentialEstimate, GeometryError> {
     if pts1.len() != pts2.len() {
@@ -254,14 +318,49 @@ pub fn estimate_essential(
     if pts1.iter().chain(pts2).flatten().any(|v| !v.is_finite()) {
         return Err(GeometryError::NonFinite);
     }
+    if let Some(w) = weights {
+        if w.len() != n {
+            return Err(GeometryError::LengthMismatch {
+                what: "weights",
+                got: w.len(),
+                expected: n,
+            });
+        }
+        if let Some((index, &value)) = w
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+        {
+            return Err(GeometryError::InvalidWeight { index, value });
+        }
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
     let mut order: Vec<usize> = (0..n).collect();
     order.shuffle(&mut rng);
+    let mut sampler = match weights {
+        None => Sampler::Uniform,
+        Some(w) => {
+            // Positions in the shuffled order, sorted stably: equal weights in random order.
+            let mut rank: Vec<usize> = (0..n).collect();
+            rank.sort_by(|&a, &b| w[order[b]].total_cmp(&w[order[a]]));
+            Sampler::Prosac {
+                sampler: Prosac::new(5, n, params.max_iterations.max(1)),
+                rank,
+            }
+        }
+    };
     let data = Data {
         p: order
             .iter()
             .map(|&i| [pts1[i][0], pts1[i][1], pts2[i][0], pts2[i][1]])
             .collect(),
+        w: match weights {
+            None => vec![1.0; n],
+            Some(w) => {
+                let most = w.iter().copied().fold(f64::MIN_POSITIVE, f64::max);
+                order.iter().map(|&i| w[i] / most + WEIGHT_FLOOR).collect()
+            }
+        },
         order,
         thr2: params.threshold * params.threshold,
     };
@@ -274,11 +373,13 @@ pub fn estimate_essential(
     let mut limit = params.max_iterations as f64;
     let mut iterations = 0;
     let (mut s1, mut s2, mut models) = (Vec::with_capacity(5), Vec::with_capacity(5), Vec::new());
+    let mut sample = Vec::with_capacity(5);
     while (iterations as f64) < limit && iterations < params.max_iterations {
         iterations += 1;
         s1.clear();
         s2.clear();
-        for k in rand::seq::index::sample(&mut rng, n, 5) {
+        sampler.draw(&mut rng, n, &mut sample);
+        for &k in &sample {
             let (a, b) = split(&data.p[k]);
             s1.push(a);
             s2.push(b);
@@ -319,15 +420,10 @@ pub fn estimate_essential(
         {
             m = o;
         }
-        let pts = data.inliers(&m, data.thr2);
+        let (pts, w) = data.inliers(&m, data.thr2);
         if pts.len() > 5 {
             let floor = 1e-3 * data.thr2.sqrt();
-            m = Model::new(refine_pose_adaptive(
-                &m.pose,
-                &pts,
-                &vec![1.0; pts.len()],
-                floor,
-            ));
+            m = Model::new(refine_pose_adaptive(&m.pose, &pts, &w, floor));
         }
     }
     let mut inliers = vec![false; n];
@@ -386,6 +482,7 @@ mod tests {
             p,
             order: (0..n).collect(),
             thr2: 1e-6,
+            w: vec![1.0; n],
         }
     }
 

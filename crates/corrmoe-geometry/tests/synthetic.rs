@@ -1,9 +1,10 @@
 //! Noise-free (and slightly noisy) synthetic two-view scenes with known pose.
 
 use corrmoe_geometry::{
-    Pose, RansacParams, decompose_essential, essential_five_point, essential_from_pose,
-    estimate_essential, estimate_pose, pixel_threshold, pose_error, recover_pose,
-    recover_pose_with_threshold, rotation_error_deg, translation_error_deg,
+    GeometryError, Pose, RansacParams, decompose_essential, essential_five_point,
+    essential_from_pose, estimate_essential, estimate_essential_weighted, estimate_pose,
+    pixel_threshold, pose_error, recover_pose, recover_pose_with_threshold, rotation_error_deg,
+    translation_error_deg,
 };
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -200,6 +201,86 @@ fn robust_estimator_with_pixel_noise() {
         let err = pose_error(&rp.pose, &s.gt);
         assert!(err.max() < 1.0, "trial {trial}: {err:?}");
     }
+}
+
+/// Weights that rank the inliers first (a network's, at 85 % outliers) find the pose within 50
+/// samples, where 50 uniform samples rarely hold a clean one.
+#[test]
+fn weights_that_rank_the_inliers_first_find_the_pose_in_few_samples() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let mut uniform_found = 0;
+    for trial in 0..5 {
+        let mut s = scene(&mut rng, 400, 12.0);
+        let truth = with_outliers(&mut rng, &mut s, 0.85);
+        // Inliers mostly weighted above outliers, not all: a ranking, not a label.
+        let weights: Vec<f64> = truth
+            .iter()
+            .map(|&t| f64::from(t) * 0.5 + rng.random_range(0.0..0.6))
+            .collect();
+        let params = RansacParams {
+            seed: trial,
+            max_iterations: 50,
+            ..Default::default()
+        };
+        let guided = estimate_essential_weighted(&s.pts1, &s.pts2, &weights, &params).unwrap();
+        let err = pose_error(&guided.pose, &s.gt).max();
+        assert!(err < 1e-5, "trial {trial}: guided {err} degrees");
+        let uniform = estimate_essential(&s.pts1, &s.pts2, &params);
+        uniform_found +=
+            usize::from(uniform.is_ok_and(|u| pose_error(&u.pose, &s.gt).max() < 1e-5));
+    }
+    assert!(uniform_found <= 1, "uniform found {uniform_found} of 5");
+}
+
+/// Inliers of which a third sit off their true place by a common shift well inside the
+/// threshold: weighted low, they barely pull the optimised pose; unweighted they bias it.
+#[test]
+fn the_optimisation_follows_the_weights() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (mut weighted, mut unweighted) = (0.0, 0.0);
+    for trial in 0..5 {
+        let mut s = scene(&mut rng, 300, 12.0);
+        let mut weights = vec![1.0; 300];
+        for (p, w) in s.pts2.iter_mut().zip(&mut weights).take(100) {
+            p[0] += 4e-4;
+            *w = 0.0;
+        }
+        let params = RansacParams {
+            seed: trial,
+            ..Default::default()
+        };
+        let w = estimate_essential_weighted(&s.pts1, &s.pts2, &weights, &params).unwrap();
+        let u = estimate_essential(&s.pts1, &s.pts2, &params).unwrap();
+        weighted += pose_error(&w.pose, &s.gt).max();
+        unweighted += pose_error(&u.pose, &s.gt).max();
+    }
+    assert!(
+        weighted < 0.5 * unweighted,
+        "summed errors: weighted {weighted}, unweighted {unweighted}"
+    );
+}
+
+#[test]
+fn weights_are_checked() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let s = scene(&mut rng, 50, 12.0);
+    let p = RansacParams::default();
+    let mut w = vec![1.0; 50];
+    assert!(matches!(
+        estimate_essential_weighted(&s.pts1, &s.pts2, &w[..49], &p),
+        Err(GeometryError::LengthMismatch {
+            what: "weights",
+            ..
+        })
+    ));
+    w[7] = -1.0;
+    assert_eq!(
+        estimate_essential_weighted(&s.pts1, &s.pts2, &w, &p),
+        Err(GeometryError::InvalidWeight {
+            index: 7,
+            value: -1.0
+        })
+    );
 }
 
 #[test]

@@ -17,14 +17,6 @@ use crate::eval::{Prediction, split_points};
 /// any keypoint's localisation error; it only keeps the scale finite on exact data).
 const REFINE_FLOOR: f64 = 1e-7;
 
-/// One pair's result from [`predict_pairs`].
-pub struct PairPrediction {
-    pub prediction: Prediction,
-    /// The eight-point solver's normalised weight of every input correspondence; 0 for the
-    /// ones the two pruning stages dropped.
-    pub weights: Vec<f32>,
-}
-
 /// `xs`: `b` pairs of `n` normalised correspondences each, `[b, n, 4]` flattened. `model` should
 /// be a `valid()` copy (batch norm on running statistics, PMix off), so pairs of a batch do not
 /// interact.
@@ -34,7 +26,7 @@ pub fn predict_pairs(
     b: usize,
     n: usize,
     device: &Device,
-) -> Result<Vec<PairPrediction>> {
+) -> Result<Vec<Prediction>> {
     let host = (model.refine != Refine::None).then(|| xs.clone());
     let xs = Tensor::<3>::from_data(TensorData::new(xs, [b, n, 4]), device);
     let out = model.forward(xs, None, &PmixNoise::off());
@@ -57,26 +49,27 @@ pub fn predict_pairs(
             {
                 weights[k as usize] = w;
             }
-            let mut prediction = Prediction {
+            let prediction = Prediction {
                 e_hat,
                 y_hat: y[n * i..n * (i + 1)].to_vec(),
+                weights: Some(weights),
             };
-            if let Some(xs) = &host {
-                prediction = refine(prediction, &xs[4 * n * i..4 * n * (i + 1)], &weights);
-            }
-            PairPrediction {
-                prediction,
-                weights,
+            match &host {
+                Some(xs) => refine(prediction, &xs[4 * n * i..4 * n * (i + 1)]),
+                None => prediction,
             }
         })
         .collect())
 }
 
 /// [`Refine::Sampson`]: E-hat moved by LM on the Sampson residuals of `xs` (`[n, 4]` flattened),
-/// each weighted by `weights` (the solver's), and the distances of all `xs` recomputed under it.
-/// A failed refinement leaves the prediction as it was.
-pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction {
+/// each weighted by the prediction's solver weight, and the distances of all `xs` recomputed
+/// under it. A failed refinement leaves the prediction as it was.
+pub fn refine(prediction: Prediction, xs: &[f32]) -> Prediction {
     let (p1, p2) = split_points(xs);
+    let Some(weights) = &prediction.weights else {
+        return prediction;
+    };
     // the matches the solver weighs (the pruned ones carry weight 0)
     let (pts, w): (Vec<[f64; 4]>, Vec<f64>) = p1
         .iter()
@@ -86,7 +79,10 @@ pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction
         .map(|((a, b), w)| ([a[0], a[1], b[0], b[1]], f64::from(*w)))
         .unzip();
     match refine_essential(&prediction.essential(), &pts, &w, REFINE_FLOOR) {
-        Some(e) => Prediction::on_points(&p1, &p2, &e),
+        Some(e) => Prediction {
+            weights: prediction.weights,
+            ..Prediction::on_points(&p1, &p2, &e)
+        },
         None => prediction,
     }
 }
@@ -94,5 +90,5 @@ pub fn refine(prediction: Prediction, xs: &[f32], weights: &[f32]) -> Prediction
 /// One pair (a batch of one): what `eval` scores.
 pub fn predict(model: &CorrMoe, batch: &Batch, device: &Device) -> Result<Prediction> {
     let mut out = predict_pairs(model, batch.xs.clone(), 1, batch.n, device)?;
-    Ok(out.remove(0).prediction)
+    Ok(out.remove(0))
 }

@@ -81,8 +81,9 @@ pub fn prune(
             for (&i, pred) in group.iter().zip(preds) {
                 let p = &pairs[i];
                 let (p1, p2) = eval::split_points(&p.xs);
-                let e = pred.prediction.essential();
-                let y_hat = pred.prediction.y_hat;
+                let e = pred.essential();
+                let weights = pred.weights.unwrap_or_default();
+                let y_hat = pred.y_hat;
                 let pose_mask = eval::predicted_inliers(&y_hat, cfg.pose_threshold);
                 let pose = eval::direct_pose(&e, &p1, &p2, &pose_mask);
                 let ransac = match ransac {
@@ -91,15 +92,21 @@ pub fn prune(
                         let seed = eval::pair_seed(0, p.index);
                         let params = eval::ransac_params(cfg, p.intrinsics.as_ref(), seed)
                             .with_context(|| p.label())?;
-                        Some(eval::ransac_pose(&p1, &p2, &pose_mask, &params))
+                        Some(eval::ransac_pose(
+                            &p1,
+                            &p2,
+                            &pose_mask,
+                            Some(&weights),
+                            &params,
+                        ))
                     }
                     false => None,
                 };
                 out[i] = Some(Pruned {
                     mask: eval::predicted_inliers(&y_hat, cfg.inlier_threshold),
-                    weights: pred.weights,
+                    weights,
                     y_hat,
-                    e_hat: pred.prediction.e_hat,
+                    e_hat: pred.e_hat,
                     pose,
                     ransac,
                 });

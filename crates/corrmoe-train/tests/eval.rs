@@ -56,10 +56,14 @@ fn gt_item(item: &EvalItem) -> Result<Prediction> {
 }
 
 fn synthetic_pairs(pairs: usize, n: usize, seed: u64) -> EvalPairs {
+    synthetic_pairs_with_outliers(pairs, n, 0.5, seed)
+}
+
+fn synthetic_pairs_with_outliers(pairs: usize, n: usize, outliers: f64, seed: u64) -> EvalPairs {
     let params = SyntheticParams {
         pairs,
         n,
-        outlier_ratio: [0.5, 0.5],
+        outlier_ratio: [outliers, outliers],
         focal_ratio: corrmoe_data::synthetic::FOCAL_RATIO,
         noise_px: 1.0,
         seed,
@@ -292,6 +296,37 @@ fn the_ransac_seed_reproduces_its_numbers_and_another_draws_other_samples() {
     assert_eq!(direct(&first), direct(&other));
 }
 
+/// A prediction's weights reach its RANSAC path: at 85 % outliers and 40 samples, weights on
+/// the true inliers find the poses that uniform sampling of the same kept points misses.
+#[test]
+fn the_ransac_path_is_guided_by_the_predictions_weights() {
+    let cfg = EvalConfig {
+        ransac_protocol: RansacProtocol::Normalised,
+        ransac_max_iters: 40,
+        ..EvalConfig::default()
+    };
+    let ransac_auc = |weighted: bool| {
+        let pairs = synthetic_pairs_with_outliers(6, 400, 0.85, 4);
+        let ev = evaluate(pairs, &cfg, Some(0), |item: &EvalItem| {
+            let b = &item.batch;
+            // every point kept (y_hat 0), the weights on the labels
+            let labels = b.ys.iter().map(|&y| f32::from(y < 1e-4)).collect();
+            Ok(Prediction {
+                y_hat: vec![0.0; b.n],
+                weights: weighted.then_some(labels),
+                ..gt_predictor(b)?
+            })
+        })
+        .unwrap();
+        ev.ransac.unwrap().overall.auc
+    };
+    let (guided, uniform) = (ransac_auc(true), ransac_auc(false));
+    assert!(
+        guided[0] > 60.0 && uniform[0] < 30.0,
+        "AUC guided {guided:?}, uniform {uniform:?}"
+    );
+}
+
 #[test]
 fn failed_predictions_count_as_infinite_errors() {
     let cfg = EvalConfig::default();
@@ -522,7 +557,11 @@ fn the_sampson_refinement_turns_loose_weights_into_an_accurate_pose() {
                 return Ok(linear);
             }
             let weights: Vec<f32> = b.ys.iter().map(|&y| f32::from(y < 1e-4)).collect();
-            Ok(refine(linear, &b.xs, &weights))
+            let weighted = Prediction {
+                weights: Some(weights),
+                ..linear
+            };
+            Ok(refine(weighted, &b.xs))
         })
         .unwrap();
         ev.direct.overall.auc

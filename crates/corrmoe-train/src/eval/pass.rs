@@ -141,7 +141,8 @@ fn score_pair(
     let ransac = match ransac {
         Some(seed) => {
             let params = ransac_params(cfg, item.intrinsics.as_ref(), pair_seed(seed, index))?;
-            Some(pair_pose(ransac_pose(&p1, &p2, &mask, &params), &gt))
+            let pose = ransac_pose(&p1, &p2, &mask, pred.weights.as_deref(), &params);
+            Some(pair_pose(pose, &gt))
         }
         None => None,
     };

@@ -3,7 +3,10 @@
 
 use corrmoe_config::{EightPoint, EvalConfig, ModelConfig, RansacProtocol, Refine};
 use corrmoe_data::EvalItem;
-use corrmoe_geometry::{Pose, RansacParams, estimate_essential, pixel_threshold, recover_pose};
+use corrmoe_geometry::{
+    Pose, RansacParams, estimate_essential, estimate_essential_weighted, pixel_threshold,
+    recover_pose,
+};
 use nalgebra::Matrix3;
 
 use crate::error::{Context, Result};
@@ -124,25 +127,30 @@ pub fn direct_pose(
     (rp.num_inliers > 0).then_some(rp.pose)
 }
 
-/// CLNet `estimate_pose_norm_kpts` on the masked points; `None` when fewer than five are masked
-/// or no model is found.
+/// CLNet `estimate_pose_norm_kpts` on the masked points, guided by the network's `weights`
+/// where given (PROSAC in their order, the local optimisation weighted by them:
+/// [`estimate_essential_weighted`]); `None` when fewer than five are masked or no model is found.
 pub fn ransac_pose(
     p1: &[[f64; 2]],
     p2: &[[f64; 2]],
     mask: &[bool],
+    weights: Option<&[f32]>,
     params: &RansacParams,
 ) -> Option<Pose> {
-    let (q1, q2): (Points, Points) = p1
-        .iter()
-        .zip(p2)
-        .zip(mask)
-        .filter(|(_, m)| **m)
-        .map(|((a, b), _)| (*a, *b))
-        .unzip();
-    if q1.len() < 5 {
+    let kept: Vec<usize> = (0..p1.len()).filter(|&i| mask[i]).collect();
+    if kept.len() < 5 {
         return None;
     }
-    let est = estimate_essential(&q1, &q2, params).ok()?;
+    let q1: Points = kept.iter().map(|&i| p1[i]).collect();
+    let q2: Points = kept.iter().map(|&i| p2[i]).collect();
+    let est = match weights {
+        Some(w) => {
+            let w: Vec<f64> = kept.iter().map(|&i| f64::from(w[i])).collect();
+            estimate_essential_weighted(&q1, &q2, &w, params)
+        }
+        None => estimate_essential(&q1, &q2, params),
+    }
+    .ok()?;
     let rp = recover_pose(&est.e, &q1, &q2, Some(&est.inliers)).ok()?;
     (rp.num_inliers > 0).then_some(rp.pose)
 }

@@ -17,6 +17,10 @@ pub struct Prediction {
     /// Symmetric epipolar distance of every one of the N input correspondences under `e_hat`
     /// (the full-size verification of spec §3.3, not only the pruned survivors).
     pub y_hat: Vec<f32>,
+    /// A network's solver weight of every correspondence (0 for those its pruning dropped),
+    /// which guide its RANSAC path (`corrmoe_geometry::estimate_essential_weighted`); `None`
+    /// for a classical method.
+    pub weights: Option<Vec<f32>>,
 }
 
 impl Prediction {
@@ -40,7 +44,11 @@ impl Prediction {
                 e_hat[3 * i + j] = e[(i, j)];
             }
         }
-        Self { e_hat, y_hat }
+        Self {
+            e_hat,
+            y_hat,
+            weights: None,
+        }
     }
 
     /// `e_hat` as a matrix.
@@ -54,6 +62,7 @@ impl Prediction {
         Self {
             e_hat: [f64::NAN; 9],
             y_hat: vec![f32::INFINITY; n],
+            weights: None,
         }
     }
 }
