@@ -149,6 +149,7 @@ pub fn header(trained: &TrainedModel, model: &CorrMoe, input: Value) -> Value {
         "pose_threshold": cfg.pose_threshold,
         "inlier_threshold": cfg.inlier_threshold,
         "ransac_threshold": eval::ransac_threshold_label(cfg),
+        "ransac_guided": cfg.ransac_guided,
     })
 }
 

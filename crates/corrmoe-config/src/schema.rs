@@ -420,6 +420,10 @@ pub struct EvalConfig {
     pub ransac_threshold: f64,
     pub ransac_confidence: f64,
     pub ransac_max_iters: usize,
+    /// Whether a model's RANSAC path is guided by the network's weights (PROSAC in their order,
+    /// the local optimisation weighted by them); `false` samples the kept matches uniformly and
+    /// optimises them unweighted, as the OANet/CLNet evaluations run OpenCV's RANSAC on them.
+    pub ransac_guided: bool,
 }
 
 /// The unit of RANSAC's inlier threshold ([`EvalConfig::ransac_protocol`]).
@@ -454,6 +458,7 @@ impl Default for EvalConfig {
             ransac_threshold: ransac.threshold,
             ransac_confidence: ransac.confidence,
             ransac_max_iters: ransac.max_iterations,
+            ransac_guided: true,
         }
     }
 }

@@ -76,9 +76,10 @@ fn yfcc_and_sun3d_are_the_paper_config() {
         paper.data.train = Some(format!("data/{stem}-sift-2000-train.hdf5").into());
         paper.data.val = Some(format!("data/{stem}-sift-2000-val.hdf5").into());
         paper.data.test = Some(format!("data/{stem}-sift-2000-test.hdf5").into());
-        // The papers' RANSAC: 1e-3 in normalised coordinates, at most 10,000 samples.
+        // The papers' RANSAC: 1e-3 in normalised coordinates, at most 10,000 samples, unguided.
         paper.eval.ransac_protocol = corrmoe_config::RansacProtocol::Normalised;
         paper.eval.ransac_max_iters = 10_000;
+        paper.eval.ransac_guided = false;
         assert_eq!(exp, paper, "{file} drifted from the defaults");
     }
 }
@@ -183,6 +184,7 @@ fn defaults_are_the_papers() {
         (v.ransac_protocol, v.ransac_threshold_px),
         (corrmoe_config::RansacProtocol::Pixels, 3.0)
     );
+    assert!(v.ransac_guided);
     let d = &e.dist;
     assert_eq!(
         (d.nproc_per_node, d.max_restarts, d.bucket_mb),

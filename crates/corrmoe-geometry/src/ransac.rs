@@ -244,8 +244,8 @@ fn iterations_needed(confidence: f64, inlier_ratio: f64, sample: i32) -> f64 {
 enum Sampler {
     /// Five points uniformly at random.
     Uniform,
-    /// PROSAC over the points ranked by quality; `rank[r]` = position in [`Data::p`] of the
-    /// `r`-th best point.
+    /// PROSAC over the points ranked by weight; `rank[r]` = position in [`Data::p`] of the
+    /// `r`-th heaviest point.
     Prosac { sampler: Prosac, rank: Vec<usize> },
 }
 

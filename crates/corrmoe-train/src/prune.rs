@@ -92,13 +92,8 @@ pub fn prune(
                         let seed = eval::pair_seed(0, p.index);
                         let params = eval::ransac_params(cfg, p.intrinsics.as_ref(), seed)
                             .with_context(|| p.label())?;
-                        Some(eval::ransac_pose(
-                            &p1,
-                            &p2,
-                            &pose_mask,
-                            Some(&weights),
-                            &params,
-                        ))
+                        let guide = cfg.ransac_guided.then_some(weights.as_slice());
+                        Some(eval::ransac_pose(&p1, &p2, &pose_mask, guide, &params))
                     }
                     false => None,
                 };

@@ -297,7 +297,8 @@ fn the_ransac_seed_reproduces_its_numbers_and_another_draws_other_samples() {
 }
 
 /// A prediction's weights reach its RANSAC path: at 85 % outliers and 40 samples, weights on
-/// the true inliers find the poses that uniform sampling of the same kept points misses.
+/// the true inliers find the poses that uniform sampling of the same kept points misses; under
+/// `eval.ransac_guided = false` they are ignored.
 #[test]
 fn the_ransac_path_is_guided_by_the_predictions_weights() {
     let cfg = EvalConfig {
@@ -305,9 +306,9 @@ fn the_ransac_path_is_guided_by_the_predictions_weights() {
         ransac_max_iters: 40,
         ..EvalConfig::default()
     };
-    let ransac_auc = |weighted: bool| {
+    let ransac_auc = |weighted: bool, cfg: &EvalConfig| {
         let pairs = synthetic_pairs_with_outliers(6, 400, 0.85, 4);
-        let ev = evaluate(pairs, &cfg, Some(0), |item: &EvalItem| {
+        let ev = evaluate(pairs, cfg, Some(0), |item: &EvalItem| {
             let b = &item.batch;
             // every point kept (y_hat 0), the weights on the labels
             let labels = b.ys.iter().map(|&y| f32::from(y < 1e-4)).collect();
@@ -320,11 +321,17 @@ fn the_ransac_path_is_guided_by_the_predictions_weights() {
         .unwrap();
         ev.ransac.unwrap().overall.auc
     };
-    let (guided, uniform) = (ransac_auc(true), ransac_auc(false));
+    let (guided, uniform) = (ransac_auc(true, &cfg), ransac_auc(false, &cfg));
     assert!(
         guided[0] > 60.0 && uniform[0] < 30.0,
         "AUC guided {guided:?}, uniform {uniform:?}"
     );
+    // eval.ransac_guided = false: the papers' protocol, the weights ignored
+    let papers = EvalConfig {
+        ransac_guided: false,
+        ..cfg
+    };
+    assert_eq!(ransac_auc(true, &papers), uniform);
 }
 
 #[test]

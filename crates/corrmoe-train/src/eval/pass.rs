@@ -141,7 +141,8 @@ fn score_pair(
     let ransac = match ransac {
         Some(seed) => {
             let params = ransac_params(cfg, item.intrinsics.as_ref(), pair_seed(seed, index))?;
-            let pose = ransac_pose(&p1, &p2, &mask, pred.weights.as_deref(), &params);
+            let weights = pred.weights.as_deref().filter(|_| cfg.ransac_guided);
+            let pose = ransac_pose(&p1, &p2, &mask, weights, &params);
             Some(pair_pose(pose, &gt))
         }
         None => None,

@@ -83,9 +83,13 @@ impl Evaluation {
         if let Some(r) = &self.ransac {
             section(
                 format!(
-                    "pose: RANSAC on y_hat < {:e}, guided by the method's weights where it gives them \
-                     (threshold {}, confidence {}, at most {} iterations)",
+                    "pose: RANSAC on y_hat < {:e}, {} (threshold {}, confidence {}, at most {} \
+                     iterations)",
                     self.eval.pose_threshold,
+                    match self.eval.ransac_guided {
+                        true => "guided by the method's weights where it gives them",
+                        false => "unguided (eval.ransac_guided = false)",
+                    },
                     ransac_threshold_label(&self.eval),
                     self.eval.ransac_confidence,
                     self.eval.ransac_max_iters
