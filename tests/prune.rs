@@ -155,6 +155,8 @@ fn pruning_the_fixture_gives_evals_numbers() {
     let inlier_th = p["inlier_threshold"].as_f64().unwrap();
     assert_eq!(pose_th, e["eval"]["pose_threshold"].as_f64().unwrap());
     assert_eq!(inlier_th, e["eval"]["inlier_threshold"].as_f64().unwrap());
+    assert_eq!(p["ransac_guided"], true);
+    assert_eq!(p["ransac_guided"], e["eval"]["ransac_guided"]);
     let (pairs, per_pair) = (
         p["pairs"].as_array().unwrap(),
         e["per_pair"].as_array().unwrap(),
@@ -321,6 +323,8 @@ fn a_text_file_with_intrinsics_gives_the_result_of_the_equivalent_dump() {
 
     let written: std::collections::HashMap<&str, Vec<f64>> = with_hdf5(|| {
         let file = hdf5::File::open(tmp.path().join("text.h5")).unwrap();
+        let guided = file.attr("ransac_guided").unwrap();
+        assert_eq!(guided.read_scalar::<u8>().unwrap(), 1);
         let g = file.group("0").unwrap();
         ["mask", "weights", "e_hat", "R", "t"]
             .map(|key| (key, g.dataset(key).unwrap().read_raw::<f64>().unwrap()))

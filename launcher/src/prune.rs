@@ -444,6 +444,11 @@ fn write_hdf5(
                 .create(key.as_str())
                 .and_then(|a| a.write_scalar(&x.as_f64().expect("a number")))
                 .with_context(|| format!("attribute `{key}`"))?,
+            Value::Bool(b) => file
+                .new_attr::<u8>()
+                .create(key.as_str())
+                .and_then(|a| a.write_scalar(&u8::from(*b)))
+                .with_context(|| format!("attribute `{key}`"))?,
             _ => {} // an unknown iteration
         }
     }
