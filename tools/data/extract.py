@@ -92,14 +92,16 @@ def c2w_to_Rt(m, opengl=True):
     return R, t
 
 
-def save_poses(out, rows):
+def save_poses(out, rows, corner=True):
+    """corner: the principal points count pixels from the top-left corner (COLMAP's, NeRF's);
+    False: from the top-left pixel's centre already (OpenCV's, as written)."""
     with open(os.path.join(out, 'poses.txt'), 'w') as f:
         f.write('# name fx fy cx cy r11 r12 r13 r21 r22 r23 r31 r32 r33 t1 t2 t3 '
                 '(world->camera, x_cam = R X + t; pinhole; pixel-corner convention)\n')
         for name, K, R, t in rows:
-            # COLMAP-derived principal points count pixels from the corner, OpenCV's from centres.
             fx, fy, cx, cy = K
-            vals = [fx, fy, cx - 0.5, cy - 0.5] + list(R.reshape(-1)) + list(t)
+            shift = 0.5 if corner else 0.0
+            vals = [fx, fy, cx - shift, cy - shift] + list(R.reshape(-1)) + list(t)
             f.write(name + ' ' + ' '.join('%.10g' % v for v in vals) + '\n')
 
 
@@ -203,6 +205,46 @@ def scene_colmap(repo, out, sparse_dir, img_dir):
     return len(kept)
 
 
+def scene_strecha(repo, out, scene_dir):
+    """Strecha et al.'s ground truth as openMVG's SfM_quality_evaluation keeps it: per image
+    `<name>.camera` beside it in gt_dense_cameras/: K (3 rows), distortion (none), R (3 rows,
+    camera to world), the camera centre C, then width and height. World to camera is R^T and
+    -R^T C. Images at full size (3072x2048); K taken as it stands (OpenCV's pixel centres, as
+    openMVG reads it)."""
+    os.makedirs(os.path.join(out, 'images'), exist_ok=True)
+    rows = []
+    for n in sorted(n for n in repo.ls(f'{scene_dir}/images') if n.endswith('.jpg')):
+        base = os.path.basename(n)
+        v = np.array(repo.show(f'{scene_dir}/gt_dense_cameras/{base}.camera').split(), float)
+        K, Rc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
+        U, _, Vt = np.linalg.svd(Rc); Rc = U @ Vt
+        with open(os.path.join(out, 'images', base), 'wb') as f:
+            f.write(repo.show(n))
+        rows.append((base, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), Rc.T, -Rc.T @ C))
+    save_poses(out, rows, corner=False)
+    return len(rows)
+
+
+def scene_pairs(repo, out, pairs_path, img_dir):
+    """SuperGlue's pair lists (`name0 name1 rot0 rot1 K0 K1 T_0to1`, K for the images as
+    stored): each pair becomes its own two-image scene, pair-NN/, the first camera at the origin,
+    the second at T_0to1, so `dump --poses` over every pair-NN/poses.txt gives exactly the listed
+    pairs. K taken as it stands (OpenCV's pixel centres, as SuperGlue's evaluation uses it)."""
+    lines = [l.split() for l in repo.show(pairs_path).decode().splitlines() if l.strip()]
+    for i, v in enumerate(lines):
+        d = os.path.join(out, f'pair-{i:02d}')
+        os.makedirs(d, exist_ok=True)
+        K0, K1 = (np.array(v[k:k + 9], float).reshape(3, 3) for k in (4, 13))
+        T = np.array(v[22:38], float).reshape(4, 4)
+        rows = []
+        for name, K, R, t in ((v[0], K0, np.eye(3), np.zeros(3)), (v[1], K1, T[:3, :3], T[:3, 3])):
+            with open(os.path.join(d, name), 'wb') as f:
+                f.write(repo.show(f'{img_dir}/{name}'))
+            rows.append((name, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), R, t))
+        save_poses(d, rows, corner=False)
+    return 2 * len(lines)
+
+
 SCENES = {
     # scene: (function, kwargs)
     'fox': (scene_transforms, dict(tf_path='data/nerf/fox/transforms.json',
@@ -225,6 +267,13 @@ SCENES = {
                                    keep_every=4)),
     'lockers': (scene_colmap, dict(sparse_dir='distorted/sparse/0', img_dir='input')),
     'juicebox': (scene_llff, dict(poses_path='poses_bounds.npy', img_dir='images')),
+    # evaluation only (never trained on, never used for a choice)
+    'fountain': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/fountain-P11')),
+    'herzjesu': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/Herz-Jesus-P8')),
+    'castle': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/castle-P19')),
+    'entry': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/entry-P10')),
+    'scannet': (scene_pairs, dict(pairs_path='assets/scannet_sample_pairs_with_gt.txt',
+                                  img_dir='assets/scannet_sample_images')),
 }
 
 if __name__ == '__main__':

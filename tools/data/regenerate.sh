@@ -6,7 +6,8 @@
 # Repositories come from SRC_CACHE (default data-src/.git-cache), one git dir per repository:
 # <owner>+<name>.git, or <owner>+<name>/repo (bare, or a clone with its .git). One that is not
 # there is cloned (bare) from github.com into SRC_CACHE/<owner>+<name>.git.
-# Usage: tools/data/regenerate.sh [scene ...]   (default: every scene, then both dumps)
+# Usage: tools/data/regenerate.sh [scene ...]   (default: every training and held-out scene, then
+#   both dumps; `--eval`: the evaluation scenes, then their dumps data/eval-*.hdf5)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SRC="${SRC_CACHE:-data-src/.git-cache}"
@@ -27,6 +28,16 @@ plant     lvllvl/NeRF                       3b6aec04f821cc5686fc40174aebfed7d182
 lockers   mamechun/gs_data                  57e50c56a1e601e468e012e0814187e5f698825b
 bird      Michael-Yi-Rong/NeRF-Pytorch      b0c10844b87e7e57b26d023805fc03bdbf3a3c54
 "
+# Evaluation only: never trained on, never used for a choice.
+EVAL_SCENES="
+fountain  openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
+herzjesu  openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
+castle    openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
+entry     openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
+scannet   magicleap/SuperGluePretrainedNetwork ddcf11f42e7e0732a0c4607648f9448ea8d73590
+"
+EVAL=0
+[ "${1:-}" = --eval ] && { EVAL=1; SCENES=$EVAL_SCENES; shift; }
 
 # The git dir of owner/name in SRC, cloned there if absent.
 git_dir() {
@@ -50,6 +61,17 @@ echo "$SCENES" | while read -r scene repo commit; do
   "$PYTHON" tools/data/extract.py "$scene" "$gd" "$commit" data-src
 done
 [ $# -gt 0 ] && exit 0
+if [ $EVAL = 1 ]; then
+  # Strecha's four scenes, every pair 5-30 degrees apart (as the temple's and bird's pairs), and
+  # SuperGlue's ScanNet sample, its 15 listed pairs as they stand.
+  # shellcheck disable=SC2046 # the scene folders have no spaces
+  "$CORRMOE" dump $(for s in fountain herzjesu castle entry; do echo --poses "data-src/$s/poses.txt"; done) \
+    --rotation 5,30 --out data/eval-strecha.hdf5
+  # shellcheck disable=SC2046
+  "$CORRMOE" dump $(for d in data-src/scannet/pair-*; do echo --poses "$d/poses.txt"; done) \
+    --rotation 0,180 --pairs 1 --out data/eval-scannet.hdf5
+  exit 0
+fi
 # Training scenes (at most 400 pairs each), and the held-out scene that chooses checkpoints
 # (100 pairs, relative rotation 5-30 degrees as the temple test pairs).
 poses() { for s in "$@"; do echo --poses "data-src/$s/poses.txt"; done; }
