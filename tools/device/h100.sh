@@ -180,10 +180,8 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
       # writes a checkpoint; the best weights and the validation log come back. REAL_ARGS: more
       # launcher arguments (e.g. "--set data.n=600" for a dump slimmed to 600 correspondences).
       for f in .device/data/*.hdf5.xz; do [ -f "$f" ] && xz -d -T0 "$f"; done
-      # REAL_RESUME=1 on a machine still warm from an earlier call continues its run.
-      resume=; if [ "${REAL_RESUME:-0}" = 1 ] && [ -d /tmp/rf ]; then resume=--resume; else rm -rf /tmp/rf; fi
-      echo "real: ${resume:-fresh run}"
-      timeout ${REAL_LIMIT:-300} $BIN experiments/real-finetune.toml $resume --device cuda --nproc-per-node 1 \
+      rm -rf /tmp/rf
+      timeout ${REAL_LIMIT:-300} $BIN experiments/real-finetune.toml --device cuda --nproc-per-node 1 \
         --set 'run.dir="/tmp/rf"' --set 'data.train=".device/data/real-train.hdf5"' \
         --set 'data.val=".device/data/real-val.hdf5"' --set train.iterations=${REAL_ITERS:-3000} \
         ${REAL_ARGS:-} 2>&1 | tee "$OUT/real.txt" | grep -vE "^\[rank 0\] +iter" | tail -20
