@@ -97,7 +97,7 @@ def save_poses(out, rows, corner=True):
     False: from the top-left pixel's centre already (OpenCV's, as written)."""
     with open(os.path.join(out, 'poses.txt'), 'w') as f:
         f.write('# name fx fy cx cy r11 r12 r13 r21 r22 r23 r31 r32 r33 t1 t2 t3 '
-                '(world->camera, x_cam = R X + t; pinhole; pixel-corner convention)\n')
+                '(world->camera, x_cam = R X + t; pinhole; pixels as OpenCV counts them)\n')
         for name, K, R, t in rows:
             fx, fy, cx, cy = K
             shift = 0.5 if corner else 0.0
