@@ -225,6 +225,25 @@ def scene_strecha(repo, out, scene_dir):
     return len(rows)
 
 
+def scene_middlebury(repo, out, par_path):
+    """A Middlebury multi-view set: `<name>_par.txt`, a count and then per image its name, K,
+    R and t (world to camera; P = K [R t], the origin at the top-left pixel), the images
+    beside it. K taken as it stands, as the temple fixture's."""
+    d = os.path.dirname(par_path)
+    os.makedirs(os.path.join(out, 'images'), exist_ok=True)
+    rows = []
+    for line in repo.show(par_path).decode().splitlines()[1:]:
+        v = line.split()
+        if not v: continue
+        a = np.array(v[1:], float)
+        K, R, t = a[:9].reshape(3, 3), a[9:18].reshape(3, 3), a[18:21]
+        with open(os.path.join(out, 'images', v[0]), 'wb') as f:
+            f.write(repo.show(f'{d}/{v[0]}'))
+        rows.append((v[0], (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), R, t))
+    save_poses(out, rows, corner=False)
+    return len(rows)
+
+
 def scene_pairs(repo, out, pairs_path, img_dir):
     """SuperGlue's pair lists (`name0 name1 rot0 rot1 K0 K1 T_0to1`, K for the images as
     stored): each pair becomes its own two-image scene, pair-NN/, the first camera at the origin,
@@ -272,6 +291,7 @@ SCENES = {
     'herzjesu': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/Herz-Jesus-P8')),
     'castle': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/castle-P19')),
     'entry': (scene_strecha, dict(scene_dir='Benchmarking_Camera_Calibration_2008/entry-P10')),
+    'dino': (scene_middlebury, dict(par_path='dinoSparseRing/dinoSR_par.txt')),
     'scannet': (scene_pairs, dict(pairs_path='assets/scannet_sample_pairs_with_gt.txt',
                                   img_dir='assets/scannet_sample_images')),
 }

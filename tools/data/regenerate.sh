@@ -34,6 +34,7 @@ fountain  openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc
 herzjesu  openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
 castle    openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
 entry     openMVG/SfM_quality_evaluation    348a981ef51112e9848acfb20004f4ed6fbc6ce3
+dino      2lambda123/VisualHull             deca8bdde2eafe79c96505d77ca388911489eb4d
 scannet   magicleap/SuperGluePretrainedNetwork ddcf11f42e7e0732a0c4607648f9448ea8d73590
 "
 EVAL=0
@@ -62,11 +63,12 @@ echo "$SCENES" | while read -r scene repo commit; do
 done
 [ $# -gt 0 ] && exit 0
 if [ $EVAL = 1 ]; then
-  # Strecha's four scenes, every pair 5-30 degrees apart (as the temple's and bird's pairs), and
-  # SuperGlue's ScanNet sample, its 15 listed pairs as they stand.
+  # Strecha's four scenes and Middlebury's dino, every pair 5-30 degrees apart (as the temple's
+  # and bird's pairs), and SuperGlue's ScanNet sample, its 15 listed pairs as they stand.
   # shellcheck disable=SC2046 # the scene folders have no spaces
   "$CORRMOE" dump $(for s in fountain herzjesu castle entry; do echo --poses "data-src/$s/poses.txt"; done) \
     --rotation 5,30 --out data/eval-strecha.hdf5
+  "$CORRMOE" dump --poses data-src/dino/poses.txt --rotation 5,30 --out data/eval-dino.hdf5
   # shellcheck disable=SC2046
   "$CORRMOE" dump $(for d in data-src/scannet/pair-*; do echo --poses "$d/poses.txt"; done) \
     --rotation 0,180 --pairs 1 --out data/eval-scannet.hdf5
