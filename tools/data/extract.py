@@ -33,6 +33,11 @@ class Repo:
             raise FileNotFoundError(f'{path}: {r.stderr.decode().strip()}')
         return r.stdout
 
+    def copy(self, path, dest):
+        """The file at `path`, byte for byte, to `dest`."""
+        with open(dest, 'wb') as f:
+            f.write(self.show(path))
+
     def ls(self, under):
         r = subprocess.run(['git', '--git-dir', self.gitdir, 'ls-tree', '-r', '--name-only',
                             self.commit, '--', under], capture_output=True, text=True, check=True)
@@ -190,13 +195,11 @@ def scene_colmap(repo, out, sparse_dir, img_dir):
     present = {os.path.basename(n): n for n in repo.ls(img_dir)}
     kept = {i: im for i, im in model.images.items() if im.name in present}
     for im in kept.values():
-        with open(os.path.join(out, 'images', im.name), 'wb') as f:
-            f.write(repo.show(present[im.name]))
+        repo.copy(present[im.name], os.path.join(out, 'images', im.name))
     if len(kept) == len(model.images):
         os.makedirs(sparse_out, exist_ok=True)
         for fn in files:
-            with open(os.path.join(sparse_out, fn), 'wb') as f:
-                f.write(repo.show(f'{sparse_dir}/{fn}'))
+            repo.copy(f'{sparse_dir}/{fn}', os.path.join(sparse_out, fn))
     else:
         print(f'  {len(model.images) - len(kept)} of the model\'s {len(model.images)} images are '
               f'not in {img_dir}; writing the model as text without them')
@@ -218,8 +221,7 @@ def scene_strecha(repo, out, scene_dir):
         v = np.array(repo.show(f'{scene_dir}/gt_dense_cameras/{base}.camera').split(), float)
         K, Rc, C = v[:9].reshape(3, 3), v[12:21].reshape(3, 3), v[21:24]
         U, _, Vt = np.linalg.svd(Rc); Rc = U @ Vt
-        with open(os.path.join(out, 'images', base), 'wb') as f:
-            f.write(repo.show(n))
+        repo.copy(n, os.path.join(out, 'images', base))
         rows.append((base, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), Rc.T, -Rc.T @ C))
     save_poses(out, rows, corner=False)
     return len(rows)
@@ -237,8 +239,7 @@ def scene_middlebury(repo, out, par_path):
         if not v: continue
         a = np.array(v[1:], float)
         K, R, t = a[:9].reshape(3, 3), a[9:18].reshape(3, 3), a[18:21]
-        with open(os.path.join(out, 'images', v[0]), 'wb') as f:
-            f.write(repo.show(f'{d}/{v[0]}'))
+        repo.copy(f'{d}/{v[0]}', os.path.join(out, 'images', v[0]))
         rows.append((v[0], (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), R, t))
     save_poses(out, rows, corner=False)
     return len(rows)
@@ -257,8 +258,7 @@ def scene_pairs(repo, out, pairs_path, img_dir):
         T = np.array(v[22:38], float).reshape(4, 4)
         rows = []
         for name, K, R, t in ((v[0], K0, np.eye(3), np.zeros(3)), (v[1], K1, T[:3, :3], T[:3, 3])):
-            with open(os.path.join(d, name), 'wb') as f:
-                f.write(repo.show(f'{img_dir}/{name}'))
+            repo.copy(f'{img_dir}/{name}', os.path.join(d, name))
             rows.append((name, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), R, t))
         save_poses(d, rows, corner=False)
     return 2 * len(lines)
