@@ -47,6 +47,7 @@ pub fn device(spec: &DeviceSpec) -> Result<Device> {
 /// an H200 the first step at B=32, N=2000 spent over 260 s tuning matrix products).
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
 fn announce_first_steps(spec: &DeviceSpec) {
+    configure_fusion();
     if configure_cubecl(|_| ()).is_some() {
         let what = if cfg!(feature = "autotune") {
             "compile and autotune this GPU's kernels, minutes on a cold cache"
@@ -77,6 +78,36 @@ pub fn configure_cubecl<T>(
     CubeClRuntimeConfig::try_set(config).then_some(edited)
 }
 
+/// How many independent blocks burn-fusion's search keeps open at once (burn's default is 5).
+/// A GPU training step waits on fusion's server thread, which after each block it runs matches
+/// every operation still pending against its cached plans again; more open blocks keep more
+/// operations pending. At 2 an H200's step took 673-758 ms rather than 895 ms, and over lavapipe
+/// the server worked 288-314 ms a step rather than 485-537 ms (docs/performance.md).
+pub const FUSION_MAX_BLOCKS: usize = 2;
+
+/// Sets burn's configuration (see [`fusion_config`]). Like cubecl's, it is read once, at the
+/// first device use; a later call changes nothing.
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+pub fn configure_fusion() {
+    use burn::BurnConfig;
+    use cubecl_runtime::config::RuntimeConfig;
+    BurnConfig::try_set(fusion_config(BurnConfig::from_current_dir()).override_from_env());
+}
+
+/// burn's configuration as `burn.toml` gives it (`found`), or, where there is none (`found` is
+/// burn's default), the default with [`FUSION_MAX_BLOCKS`].
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn fusion_config(found: burn::BurnConfig) -> burn::BurnConfig {
+    let value = |c: &burn::BurnConfig| serde_json::to_value(c).ok();
+    if value(&found) != value(&burn::BurnConfig::default()) {
+        return found;
+    }
+    serde_json::from_value(serde_json::json!({
+        "fusion": { "beam_search": { "max_blocks": FUSION_MAX_BLOCKS } }
+    }))
+    .expect("burn's configuration takes a partial fusion section")
+}
+
 pub use corrmoe_dist::to_host;
 
 /// An integer tensor's values on the host (the network's indices and expert choices): one
@@ -90,7 +121,7 @@ pub fn indices_to_host<const D: usize>(t: Tensor<D, Int>) -> Result<Vec<i64>> {
 
 #[cfg(all(test, any(feature = "cuda", feature = "wgpu")))]
 mod tests {
-    use super::configure_cubecl;
+    use super::{FUSION_MAX_BLOCKS, configure_cubecl, configure_fusion, fusion_config};
     use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
 
     /// The configuration is set once, before any device use, with the kernel cache on; a later
@@ -105,5 +136,28 @@ mod tests {
         assert_eq!(configure_cubecl(|_| ()), None);
         let config = CubeClRuntimeConfig::get();
         assert!(config.compilation.cache && config.autotune.logger.append);
+    }
+
+    /// burn-fusion searches with corrmoe's number of open blocks (no burn.toml above the crate).
+    #[test]
+    fn fusion_searches_with_corrmoes_open_blocks() {
+        configure_fusion();
+        let config = burn::runtime_config();
+        assert_eq!(config.fusion().beam_search.max_blocks, FUSION_MAX_BLOCKS);
+    }
+
+    /// A burn.toml is kept as burn reads it, whatever it sets.
+    #[test]
+    fn a_burn_toml_keeps_burns_own_reading() {
+        let file = |v: serde_json::Value| serde_json::from_value::<burn::BurnConfig>(v).unwrap();
+        let blocks = |c: burn::BurnConfig| c.fusion().beam_search.max_blocks;
+        let four = file(serde_json::json!({"fusion": {"beam_search": {"max_blocks": 4}}}));
+        assert_eq!(blocks(fusion_config(four)), 4);
+        let logged = file(serde_json::json!({"fusion": {"growth_patience": 8}}));
+        assert_eq!(blocks(fusion_config(logged)), 5);
+        assert_eq!(
+            blocks(fusion_config(burn::BurnConfig::default())),
+            FUSION_MAX_BLOCKS
+        );
     }
 }
