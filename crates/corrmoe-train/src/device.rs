@@ -22,7 +22,7 @@ pub fn device(spec: &DeviceSpec) -> Result<Device> {
                     ""
                 }
             );
-            announce_first_steps(spec);
+            configure_gpu(spec);
             Ok(Device::cuda(*i))
         }
         #[cfg(not(feature = "cuda"))]
@@ -33,7 +33,7 @@ pub fn device(spec: &DeviceSpec) -> Result<Device> {
         // wgpu's own choice of adapter; `CUBECL_WGPU_DEFAULT_DEVICE=Cpu` picks lavapipe
         #[cfg(feature = "wgpu")]
         DeviceSpec::Wgpu => {
-            announce_first_steps(spec);
+            configure_gpu(spec);
             Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
         }
         #[cfg(not(feature = "wgpu"))]
@@ -43,10 +43,11 @@ pub fn device(spec: &DeviceSpec) -> Result<Device> {
     }
 }
 
-/// Said once per process, since a run's first steps on a GPU are silent for minutes otherwise (on
-/// an H200 the first step at B=32, N=2000 spent over 260 s tuning matrix products).
+/// burn's and cubecl's configuration, set before the device's first use, and the first steps
+/// announced once per process, since a run's first steps on a GPU are silent for minutes otherwise
+/// (on an H200 the first step at B=32, N=2000 spent over 260 s tuning matrix products).
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
-fn announce_first_steps(spec: &DeviceSpec) {
+fn configure_gpu(spec: &DeviceSpec) {
     configure_fusion();
     if configure_cubecl(|_| ()).is_some() {
         let what = if cfg!(feature = "autotune") {
