@@ -275,6 +275,63 @@ fn eval_on_the_real_pairs_fixture_prints_and_writes_the_metrics() {
     }
 }
 
+/// `--seeds`: each seed's AUC is the one `--seed` alone gives, their mean is reported, and the
+/// rest of the result is the first seed's; a model's direct pose has nothing to seed.
+#[test]
+fn eval_over_seeds_gives_each_seeds_auc_and_their_mean() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = fixture();
+    let eval = |extra: &[&str], name: &str| -> serde_json::Value {
+        let json = tmp.path().join(name);
+        let mut args = vec![
+            "eval",
+            "--baseline",
+            "ransac",
+            "--data",
+            data.to_str().unwrap(),
+        ];
+        args.extend(["--json", json.to_str().unwrap()]);
+        args.extend(extra);
+        ok(&launch(&args, tmp.path()));
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+    };
+    let both = eval(&["--seeds", "2"], "both.json");
+    let second = eval(&["--seed", "1"], "second.json");
+    let runs = &both["seed_runs"];
+    assert_eq!(runs["path"], "direct");
+    assert_eq!(runs["seeds"], serde_json::json!([0, 1]));
+    assert_eq!(runs["auc"][0], both["auc"]);
+    assert_eq!(runs["auc"][1], second["auc"]);
+    assert_ne!(
+        runs["auc"][0], runs["auc"][1],
+        "the two seeds should differ here"
+    );
+    assert!(second.get("seed_runs").is_none(), "{second}");
+    for k in 0..3 {
+        let auc = |i: usize| runs["auc"][i][k].as_f64().unwrap();
+        let mean = runs["mean"][k].as_f64().unwrap();
+        assert!((mean - (auc(0) + auc(1)) / 2.0).abs() < 1e-9, "{runs}");
+        assert_eq!(runs["min"][k].as_f64().unwrap(), auc(0).min(auc(1)));
+        assert_eq!(runs["max"][k].as_f64().unwrap(), auc(0).max(auc(1)));
+    }
+    let model = repo().join("models/corrmoe-compact-real.safetensors");
+    let text = failed(&launch(
+        &[
+            "eval",
+            model.to_str().unwrap(),
+            "--data",
+            data.to_str().unwrap(),
+            "--seeds",
+            "2",
+        ],
+        tmp.path(),
+    ));
+    assert!(
+        text.contains("--seeds 2") && text.contains("--ransac"),
+        "{text}"
+    );
+}
+
 #[test]
 fn the_ransac_baseline_has_the_same_format() {
     let tmp = tempfile::tempdir().unwrap();

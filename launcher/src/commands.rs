@@ -145,6 +145,11 @@ pub struct EvalArgs {
     /// its own seed, derived from this one and the pair's index.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Run the robust estimator under this many seeds, `--seed` and the ones after it: the
+    /// table and JSON keep the first seed's results and add each seed's AUC and their mean,
+    /// smallest and largest (`seed_runs`). A model runs its network once.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub seeds: u64,
     /// Also draw the cumulative pose-error curves (`.png`; feature `vision`). With a model: its
     /// direct curve, its RANSAC curve with `--ransac`, and the baseline's (`--baseline ransac`
     /// with the same settings and seed, on the same pairs); with `--baseline ransac`, the
@@ -181,37 +186,65 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.plot {
         plot::check(path)?;
     }
+    let seeds: Vec<u64> = (args.seed..args.seed.saturating_add(args.seeds)).collect();
     let (evaluation, baseline) = match (&args.baseline, &args.model) {
         (Some(name), None) => {
             if name != "ransac" {
                 bail!("--baseline {name}: unknown baseline (known: ransac)");
             }
             let cfg = settings(&Experiment::default(), &args.set)?.eval;
-            (baseline_evaluation(&args.data, 8, &cfg, args.seed)?, None)
+            let runs = seeds
+                .iter()
+                .map(|&seed| baseline_evaluation(&args.data, 8, &cfg, seed))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            (eval::Evaluation::over_seeds(seeds, runs), None)
         }
         (None, Some(model_path)) => {
+            if seeds.len() > 1 && !args.ransac {
+                bail!(
+                    "--seeds {}: a model's pose is seeded only with --ransac (its direct pose \
+                     draws nothing at random)",
+                    args.seeds
+                );
+            }
             let dev = device(&args.device.parse::<DeviceSpec>()?)?;
             let trained = load_trained(model_path, args.best, &dev)?;
             let exp = settings(&trained.experiment, &args.set)?;
             let model = trained.model.valid().with_solver(&exp.model);
             let min = min_points(&exp.model);
-            let pairs = EvalPairs::new(Source::dump(&args.data, min)?, 2)?;
             let label = match trained.iteration {
                 Some(it) => format!("corrmoe@{it}"),
                 None => format!("corrmoe:{}", trained.file.display()),
             };
-            let ransac = args.ransac.then_some(args.seed);
-            let evaluation = eval::evaluate(pairs, &exp.eval, ransac, |item| {
-                predict(&model, &item.batch, &dev)
-            })?
-            .labelled(&label, &args.data)
-            .estimated_by(eval::network_estimator(&exp.model));
+            // The network runs once: later seeds read its predictions back, in the pass's order.
+            let mut predictions: Vec<eval::Prediction> = Vec::new();
+            let mut runs = Vec::new();
+            for &seed in &seeds {
+                let pairs = EvalPairs::new(Source::dump(&args.data, min)?, 2)?;
+                let mut index = 0;
+                let evaluation =
+                    eval::evaluate(pairs, &exp.eval, args.ransac.then_some(seed), |item| {
+                        let p = match predictions.get(index) {
+                            Some(p) => p.clone(),
+                            None => {
+                                let p = predict(&model, &item.batch, &dev)?;
+                                predictions.push(p.clone());
+                                p
+                            }
+                        };
+                        index += 1;
+                        Ok(p)
+                    })?
+                    .labelled(&label, &args.data)
+                    .estimated_by(eval::network_estimator(&exp.model));
+                runs.push(evaluation);
+            }
             // The plot's reference: the baseline under the same settings and seed.
             let baseline = match args.plot {
                 Some(_) => Some(baseline_evaluation(&args.data, min, &exp.eval, args.seed)?),
                 None => None,
             };
-            (evaluation, baseline)
+            (eval::Evaluation::over_seeds(seeds, runs), baseline)
         }
         (Some(_), Some(_)) => bail!("give either a model or --baseline, not both"),
         (None, None) => {

@@ -28,4 +28,4 @@ pub use pose::{
     ransac_params, ransac_pose, ransac_threshold_label,
 };
 pub use prediction::{Points, Prediction, predicted_inliers, split_points};
-pub use result::{Evaluation, PairPose, PairResult, PathMetrics};
+pub use result::{Evaluation, PairPose, PairResult, PathMetrics, SeedRuns};

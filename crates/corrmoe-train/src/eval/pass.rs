@@ -62,6 +62,7 @@ pub fn evaluate(
         thresholds_deg: THRESHOLDS_DEG,
         eval: cfg.clone(),
         per_pair,
+        seed_runs: None,
     })
 }
 

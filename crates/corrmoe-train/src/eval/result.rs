@@ -64,7 +64,7 @@ pub struct PairResult {
 /// [`Evaluation::write_json`]). Top-level keys: `method`, `data`, then the direct path's
 /// metrics (`pairs`, `auc`, `map`, `precision`, `recall`, `f1`, `f1_mean`, `scenes`), `ransac`
 /// (the same block for the RANSAC path, `null` when not run), `thresholds_deg`, `eval` (the
-/// settings used) and `per_pair`.
+/// settings used), `per_pair` and, under several seeds, `seed_runs`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Evaluation {
     /// What was evaluated (a checkpoint, `"ransac-baseline"`, …); set with [`Self::labelled`].
@@ -85,6 +85,24 @@ pub struct Evaluation {
     /// The thresholds and RANSAC settings the numbers were computed with.
     pub eval: EvalConfig,
     pub per_pair: Vec<PairResult>,
+    /// The seeded path's AUC under each of several seeds (`eval --seeds`); absent for one seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed_runs: Option<SeedRuns>,
+}
+
+/// The AUC of the path a seed drives, under several seeds of the robust estimator: its numbers
+/// move from seed to seed by more than methods differ, so comparisons take the mean.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeedRuns {
+    /// `"ransac"` for a model's RANSAC path; `"direct"` for the baseline, whose direct pose is
+    /// the robust estimator.
+    pub path: String,
+    pub seeds: Vec<u64>,
+    /// Overall AUC@5/10/20 under each seed, in the order of `seeds`.
+    pub auc: Vec<[f64; 3]>,
+    pub mean: [f64; 3],
+    pub min: [f64; 3],
+    pub max: [f64; 3],
 }
 
 impl Evaluation {
@@ -93,6 +111,41 @@ impl Evaluation {
         self.method = method.into();
         self.data = data.as_ref().display().to_string();
         self
+    }
+
+    /// The first of `runs`, the same evaluation under each of `seeds`, with their AUC on the
+    /// path a seed drives (RANSAC where it ran, else the direct pose: the baseline's robust
+    /// estimator) when there are several.
+    pub fn over_seeds(seeds: Vec<u64>, runs: Vec<Evaluation>) -> Self {
+        let auc: Vec<[f64; 3]> = runs
+            .iter()
+            .map(|r| r.ransac.as_ref().unwrap_or(&r.direct).overall.auc)
+            .collect();
+        let mut first = runs
+            .into_iter()
+            .next()
+            .expect("an evaluation for each seed");
+        if auc.len() < 2 {
+            return first;
+        }
+        let fold = |f: fn(f64, f64) -> f64, init: f64| {
+            std::array::from_fn(|k| auc.iter().map(|a| a[k]).fold(init, f))
+        };
+        let sum: [f64; 3] = fold(|a, b| a + b, 0.0);
+        first.seed_runs = Some(SeedRuns {
+            path: if first.ransac.is_some() {
+                "ransac"
+            } else {
+                "direct"
+            }
+            .into(),
+            seeds,
+            mean: sum.map(|s| s / auc.len() as f64),
+            min: fold(f64::min, f64::INFINITY),
+            max: fold(f64::max, f64::NEG_INFINITY),
+            auc,
+        });
+        first
     }
 
     /// Names how the direct path's Ê was made, for the table and the JSON (`direct_estimator`).

@@ -97,6 +97,28 @@ impl Evaluation {
                 r,
             );
         }
+        if let Some(runs) = &self.seed_runs {
+            let [t0, t1, t2] = self.thresholds_deg;
+            let auc = |a: &[f64; 3]| format!("{:>7.2} {:>7.2} {:>7.2}", a[0], a[1], a[2]);
+            out.push_str(&format!(
+                "\npose: {}, AUC under {} seeds of the robust estimator (above: seed {})\n",
+                runs.path,
+                runs.seeds.len(),
+                runs.seeds[0]
+            ));
+            let (a0, a1, a2) = (
+                format!("AUC@{t0}"),
+                format!("AUC@{t1}"),
+                format!("AUC@{t2}"),
+            );
+            out.push_str(&format!("{:<7} {a0:>7} {a1:>7} {a2:>7}\n", "seed"));
+            for (seed, a) in runs.seeds.iter().zip(&runs.auc) {
+                out.push_str(&format!("{seed:<7} {}\n", auc(a)));
+            }
+            for (name, a) in [("mean", &runs.mean), ("min", &runs.min), ("max", &runs.max)] {
+                out.push_str(&format!("{name:<7} {}\n", auc(a)));
+            }
+        }
         out.push_str(&format!(
             "\nAUC: true AUC (percent); mAP: OANet histogram; P/R/F on all correspondences, y_hat < {:e}\n",
             self.eval.inlier_threshold
