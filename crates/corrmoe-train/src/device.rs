@@ -83,30 +83,39 @@ pub fn configure_cubecl<T>(
 /// A GPU training step waits on fusion's server thread, which after each block it runs matches
 /// every operation still pending against its cached plans again; more open blocks keep more
 /// operations pending. At 2 an H200's step took 673-758 ms rather than 895 ms, and over lavapipe
-/// the server worked 288-314 ms a step rather than 485-537 ms (docs/performance.md).
+/// the server worked 423 ms a step rather than 623 ms, run after run (docs/performance.md).
 pub const FUSION_MAX_BLOCKS: usize = 2;
 
 /// Sets burn's configuration (see [`fusion_config`]). Like cubecl's, it is read once, at the
 /// first device use; a later call changes nothing.
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
-pub fn configure_fusion() {
+fn configure_fusion() {
     use burn::BurnConfig;
     use cubecl_runtime::config::RuntimeConfig;
-    BurnConfig::try_set(fusion_config(BurnConfig::from_current_dir()).override_from_env());
+    let file = std::env::current_dir().is_ok_and(|cwd| burn_toml_above(&cwd));
+    let found = file.then(BurnConfig::from_current_dir);
+    BurnConfig::try_set(fusion_config(found).override_from_env());
 }
 
-/// burn's configuration as `burn.toml` gives it (`found`), or, where there is none (`found` is
-/// burn's default), the default with [`FUSION_MAX_BLOCKS`].
+/// Whether `dir` or a parent holds a file burn reads its configuration from.
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
-fn fusion_config(found: burn::BurnConfig) -> burn::BurnConfig {
-    let value = |c: &burn::BurnConfig| serde_json::to_value(c).ok();
-    if value(&found) != value(&burn::BurnConfig::default()) {
-        return found;
-    }
-    serde_json::from_value(serde_json::json!({
-        "fusion": { "beam_search": { "max_blocks": FUSION_MAX_BLOCKS } }
-    }))
-    .expect("burn's configuration takes a partial fusion section")
+fn burn_toml_above(dir: &std::path::Path) -> bool {
+    use cubecl_runtime::config::RuntimeConfig;
+    let names = burn::BurnConfig::file_names();
+    dir.ancestors()
+        .any(|d| names.iter().any(|name| d.join(name).is_file()))
+}
+
+/// burn's configuration as a `burn.toml` (in the working directory or a parent) gives it, or,
+/// where there is none (`None`), burn's default with [`FUSION_MAX_BLOCKS`].
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+fn fusion_config(found: Option<burn::BurnConfig>) -> burn::BurnConfig {
+    found.unwrap_or_else(|| {
+        serde_json::from_value(serde_json::json!({
+            "fusion": { "beam_search": { "max_blocks": FUSION_MAX_BLOCKS } }
+        }))
+        .expect("burn's configuration takes a partial fusion section")
+    })
 }
 
 pub use corrmoe_dist::to_host;
@@ -122,7 +131,9 @@ pub fn indices_to_host<const D: usize>(t: Tensor<D, Int>) -> Result<Vec<i64>> {
 
 #[cfg(all(test, any(feature = "cuda", feature = "wgpu")))]
 mod tests {
-    use super::{FUSION_MAX_BLOCKS, configure_cubecl, configure_fusion, fusion_config};
+    use super::{
+        FUSION_MAX_BLOCKS, burn_toml_above, configure_cubecl, configure_fusion, fusion_config,
+    };
     use cubecl_runtime::config::{CubeClRuntimeConfig, RuntimeConfig};
 
     /// The configuration is set once, before any device use, with the kernel cache on; a later
@@ -152,13 +163,17 @@ mod tests {
     fn a_burn_toml_keeps_burns_own_reading() {
         let file = |v: serde_json::Value| serde_json::from_value::<burn::BurnConfig>(v).unwrap();
         let blocks = |c: burn::BurnConfig| c.fusion().beam_search.max_blocks;
-        let four = file(serde_json::json!({"fusion": {"beam_search": {"max_blocks": 4}}}));
-        assert_eq!(blocks(fusion_config(four)), 4);
-        let logged = file(serde_json::json!({"fusion": {"growth_patience": 8}}));
-        assert_eq!(blocks(fusion_config(logged)), 5);
-        assert_eq!(
-            blocks(fusion_config(burn::BurnConfig::default())),
-            FUSION_MAX_BLOCKS
-        );
+        let five = file(serde_json::json!({"fusion": {"beam_search": {"max_blocks": 5}}}));
+        assert_eq!(blocks(fusion_config(Some(five))), 5);
+        let other = file(serde_json::json!({"fusion": {"growth_patience": 8}}));
+        assert_eq!(blocks(fusion_config(Some(other))), 5);
+        assert_eq!(blocks(fusion_config(None)), FUSION_MAX_BLOCKS);
+        // found in the working directory or any parent, as burn looks for it
+        let tmp = tempfile::tempdir().unwrap();
+        let below = tmp.path().join("runs/a");
+        std::fs::create_dir_all(&below).unwrap();
+        assert!(!burn_toml_above(&below));
+        std::fs::write(tmp.path().join("burn.toml"), "[fusion]\n").unwrap();
+        assert!(burn_toml_above(&below) && burn_toml_above(tmp.path()));
     }
 }
