@@ -2,7 +2,7 @@
 //! block that stacks it after flow attention (spec 2.9).
 
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::nn::Linear;
 use burn::prelude::*;
 use burn::tensor::IndexingUpdateOp;
 use burn::tensor::activation::softmax;
@@ -10,7 +10,7 @@ use burn::tensor::activation::softmax;
 use crate::affine::apply;
 use crate::flow_attention::FlowAttention;
 use crate::gelu::gelu;
-use crate::layers::linear;
+use crate::layers::{LayerNorm, linear};
 use crate::rows;
 use crate::top_k::top_k;
 use corrmoe_config::{Dispatch, Gate, ModelConfig};
@@ -185,11 +185,7 @@ pub struct BiFusion {
 
 impl BiFusion {
     pub fn new(cfg: &ModelConfig, device: &Device) -> Self {
-        let ln = || {
-            LayerNormConfig::new(cfg.width)
-                .with_epsilon(cfg.ln_eps)
-                .init(device)
-        };
+        let ln = || LayerNorm::new(cfg.width, cfg.ln_eps, device);
         Self {
             attn: FlowAttention::new(cfg.width, cfg.heads, cfg.flow_eps, device),
             norm1: ln(),

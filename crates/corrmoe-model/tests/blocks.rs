@@ -500,6 +500,127 @@ fn batch_norm_of_the_instance_norm_in_one_map_equals_the_two_norms() {
     );
 }
 
+/// The values and gradients (`x`, `gamma`, `beta`) of `got` and `want`, two functions of the
+/// same input and parameters, under a random linear functional of their outputs.
+fn assert_same_gradients(
+    x: Tensor<3>,
+    got: impl Fn(Tensor<3>) -> (Tensor<3>, [Tensor<1>; 2]),
+    want: impl Fn(Tensor<3>) -> (Tensor<3>, [Tensor<1>; 2]),
+    tol: f32,
+) {
+    let x = x.detach().require_grad();
+    let weights = tensor3(&random(9, x.shape().num_elements()), x.dims(), &x.device());
+    let run = |f: &dyn Fn(Tensor<3>) -> (Tensor<3>, [Tensor<1>; 2])| {
+        let (y, params) = f(x.clone());
+        let grads = (y.clone() * weights.clone()).sum().backward();
+        let mut all = vec![values(y), values(x.grad(&grads).unwrap())];
+        all.extend(params.map(|p| values(p.grad(&grads).unwrap())));
+        all
+    };
+    let (got, want) = (run(&got), run(&want));
+    for (name, (g, w)) in ["values", "d/dx", "d/dgamma", "d/dbeta"]
+        .into_iter()
+        .zip(got.iter().zip(&want))
+    {
+        assert_close(name, g, w, tol);
+    }
+}
+
+/// Random affine parameters `[c]` (gamma about 1) on `device`, requiring gradients.
+fn affine_params(seed: u64, c: usize, device: &Device) -> [Tensor<1>; 2] {
+    let t = |seed| Tensor::<1>::from_data(TensorData::new(random(seed, c), [c]), device);
+    [
+        (t(seed) + 1.0).detach().require_grad(),
+        t(seed + 1).require_grad(),
+    ]
+}
+
+#[test]
+fn batch_norm_in_training_has_the_gradients_of_its_definition() {
+    use burn::module::Param;
+    use corrmoe_model::layers::BatchNorm;
+    let device = Device::flex().autodiff();
+    let (g, m, c, eps) = (3, 4, 5, 1e-5);
+    let [gamma, beta] = affine_params(2, c, &device);
+    let mut bn = BatchNorm::new(c, &device);
+    (bn.gamma, bn.beta) = (
+        Param::from_tensor(gamma.clone()),
+        Param::from_tensor(beta.clone()),
+    );
+    let x = tensor3(&random(3, g * m * c), [g, m, c], &device) * 3.0 + 1.0;
+    let rows = (g * m) as f64;
+    // the rows in three groups: both levels of each sum
+    assert_same_gradients(
+        x.clone(),
+        |x| (bn.forward_in_groups(x), [bn.gamma.val(), bn.beta.val()]),
+        |x| {
+            let flat = x.reshape([1, g * m, c]);
+            let (var, mean) = flat.clone().var_mean_bias(1);
+            let y = (flat - mean) / (var + eps).sqrt() * gamma.clone().reshape([1, 1, c])
+                + beta.clone().reshape([1, 1, c]);
+            (y.reshape([g, m, c]), [gamma.clone(), beta.clone()])
+        },
+        1e-4,
+    );
+    // the running estimates: 0.9 of the initial ones (0 and 1) and 0.1 of the batch's (its
+    // unbiased variance)
+    let flat = x.inner().reshape([g * m, c]);
+    let (var, mean) = flat.var_mean_bias(0);
+    let want_mean: Vec<f32> = values(mean).iter().map(|v| v * 0.1).collect();
+    let want_var: Vec<f32> = values(var)
+        .iter()
+        .map(|v| 0.9 + v * (rows / (rows - 1.0)) as f32 * 0.1)
+        .collect();
+    assert_close(
+        "running mean",
+        &values(bn.running_mean.value_sync()),
+        &want_mean,
+        1e-5,
+    );
+    assert_close(
+        "running variance",
+        &values(bn.running_var.value_sync()),
+        &want_var,
+        1e-5,
+    );
+}
+
+#[test]
+fn layer_norm_equals_burns_with_its_gradients() {
+    use burn::module::Param;
+    use burn::nn::LayerNormConfig;
+    use corrmoe_model::layers::LayerNorm;
+    let device = Device::flex().autodiff();
+    let (b, n, c, eps) = (2, 7, 6, 1e-5);
+    let [gamma, beta] = affine_params(4, c, &device);
+    let mut ours = LayerNorm::new(c, eps, &device);
+    (ours.gamma, ours.beta) = (
+        Param::from_tensor(gamma.clone()),
+        Param::from_tensor(beta.clone()),
+    );
+    let mut burns = LayerNormConfig::new(c).with_epsilon(eps).init(&device);
+    (burns.gamma, burns.beta) = (Param::from_tensor(gamma), Some(Param::from_tensor(beta)));
+    let x = tensor3(&random(5, b * n * c), [b, n, c], &device) * 2.0 - 0.5;
+    let params = |gamma: &Param<Tensor<1>>, beta: &Param<Tensor<1>>| [gamma.val(), beta.val()];
+    assert_same_gradients(
+        x.clone(),
+        |x| (ours.forward(x), params(&ours.gamma, &ours.beta)),
+        |x| {
+            (
+                burns.forward(x),
+                params(&burns.gamma, burns.beta.as_ref().unwrap()),
+            )
+        },
+        1e-4,
+    );
+    assert_close(
+        "without autodiff",
+        &values(ours.valid().forward(x.clone().inner())),
+        &values(burns.valid().forward(x.inner())),
+        1e-5,
+    );
+}
+
 #[test]
 fn the_pruning_ranks_like_a_stable_descending_sort_on_the_host() {
     let device = Device::flex();

@@ -10,6 +10,8 @@ use crate::affine::apply;
 use crate::gelu::gelu;
 use crate::rows;
 
+mod norm_ops;
+
 /// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
 pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
     LinearConfig::new(cin, cout).init(device)
@@ -57,23 +59,17 @@ impl BatchNorm {
     /// [`Self::forward`] of `x: [G, M, C]`, the rows in `G` groups (`crate::rows`).
     pub fn forward_in_groups(&self, x: Tensor<3>) -> Tensor<3> {
         let [g, m, c] = x.dims();
-        let (mean, var) = match self.uses_batch_stats(&x) {
-            true => {
-                let mean = rows::mean_rows(x.clone()); // [1,1,C]
-                let centred = x.clone() - rows::per_group(mean.clone(), g);
-                let var = rows::mean_rows(centred.square());
-                self.track(mean.clone().reshape([c]), var.clone().reshape([c]), g * m);
-                (mean, var)
-            }
-            false => {
-                let (mean, var) = self.running(&x.device());
-                (mean.reshape([1, 1, c]), var.reshape([1, 1, c]))
-            }
-        };
-        let per_group = |t: Tensor<3>| rows::per_group(t, g);
-        (x - per_group(mean)) / per_group((var + self.eps).sqrt())
-            * per_group(self.gamma.val().reshape([1, 1, c]))
-            + per_group(self.beta.val().reshape([1, 1, c]))
+        if self.uses_batch_stats(&x) {
+            let (y, mean, var) =
+                norm_ops::batch_norm(x, self.gamma.val(), self.beta.val(), self.eps);
+            self.track(Some(mean), var, g * m);
+            return y;
+        }
+        let (mean, var) = self.running(&x.device());
+        let per_channel = |t: Tensor<1>| t.reshape([1, 1, c]);
+        (x - per_channel(mean)) / per_channel((var + self.eps).sqrt())
+            * per_channel(self.gamma.val())
+            + per_channel(self.beta.val())
     }
 
     /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
@@ -88,7 +84,11 @@ impl BatchNorm {
                     .powi_scalar(2)
                     .mean_dim(2)
                     .mean_dim(0);
-                self.track(mean.clone().reshape([c]), var.clone().reshape([c]), b * l);
+                self.track(
+                    Some(mean.clone().reshape([c])),
+                    var.clone().reshape([c]),
+                    b * l,
+                );
                 (mean, var)
             }
             false => {
@@ -118,19 +118,18 @@ impl BatchNorm {
     /// groups (`crate::rows`).
     pub fn instance_normed_in_groups(&self, x: Tensor<4>, eps: f64) -> Tensor<4> {
         let [b, g, m, c] = x.dims();
+        if self.uses_batch_stats(&x) {
+            let (gamma, beta) = (self.gamma.val(), self.beta.val());
+            let (y, batch_var) = norm_ops::instance_batch_norm(x, gamma, beta, eps, self.eps);
+            self.track(None, batch_var, b * g * m);
+            return y;
+        }
         let mean = rows::mean_rows(x.clone()); // [B,1,1,C]
         let centred = x - rows::per_group(mean, g);
-        let var = rows::mean_rows(centred.clone().square());
-        let inv_std = (var.clone() + eps).sqrt().recip();
-        let (bn_mean, bn_var) = match self.uses_batch_stats(&centred) {
-            true => {
-                let bn_var = (var.clone() / (var + eps)).mean_dim(0); // [1,1,1,C]
-                let zero = Tensor::zeros([c], &centred.device());
-                self.track(zero.clone(), bn_var.clone().reshape([c]), b * g * m);
-                (zero, bn_var.reshape([c]))
-            }
-            false => self.running(&centred.device()),
-        };
+        let inv_std = (rows::mean_rows(centred.clone().square()) + eps)
+            .sqrt()
+            .recip();
+        let (bn_mean, bn_var) = self.running(&centred.device());
         let gain = self.gamma.val() / (bn_var + self.eps).sqrt(); // [C]
         let shift = self.beta.val() - bn_mean * gain.clone();
         let scale = rows::per_group(inv_std * gain.reshape([1, 1, 1, c]), g); // [B,G,1,C]
@@ -142,13 +141,17 @@ impl BatchNorm {
         x.device().is_autodiff() && self.batch_stats.is_enabled()
     }
 
-    /// Folds a batch's mean and biased variance over `rows` entries into the running estimates.
-    fn track(&self, mean: Tensor<1>, var: Tensor<1>, rows: usize) {
+    /// Folds a batch's mean (`None`: zero) and biased variance over `rows` entries into the
+    /// running estimates.
+    fn track(&self, mean: Option<Tensor<1>>, var: Tensor<1>, rows: usize) {
         let unbiased = var.detach() * (rows as f64 / (rows.max(2) - 1) as f64);
         let m = self.momentum;
-        let (rm, rv) = self.running(&mean.device());
-        self.running_mean
-            .update((rm * (1.0 - m) + mean.detach() * m).detach());
+        let (rm, rv) = self.running(&unbiased.device());
+        let rm = rm * (1.0 - m);
+        self.running_mean.update(match mean {
+            Some(mean) => (rm + mean.detach() * m).detach(),
+            None => rm.detach(),
+        });
         self.running_var
             .update((rv * (1.0 - m) + unbiased * m).detach());
         // Commit now (burn keeps an update pending per thread until the next read): a module
@@ -162,6 +165,34 @@ impl BatchNorm {
             self.running_mean.value_sync().to_device(device),
             self.running_var.value_sync().to_device(device),
         )
+    }
+}
+
+/// Layer norm over the last axis with learned `gamma` and `beta` (burn's `LayerNorm`, and its
+/// record), through [`norm_ops::layer_norm`]: a backward of its own in training.
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    pub gamma: Param<Tensor<1>>,
+    pub beta: Param<Tensor<1>>,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(channels: usize, eps: f64, device: &Device) -> Self {
+        Self {
+            gamma: Param::from_tensor(Tensor::ones([channels], device)),
+            beta: Param::from_tensor(Tensor::zeros([channels], device)),
+            eps,
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dims = x.dims();
+        let c = dims[D - 1];
+        let rows = x.shape().num_elements() / c;
+        let g = rows::groups(rows, &x.device());
+        let x = x.reshape([g, rows / g, c]);
+        norm_ops::layer_norm(x, self.gamma.val(), self.beta.val(), self.eps).reshape(dims)
     }
 }
 

@@ -1,0 +1,451 @@
+//! The network's normalisations in training, each one operation with a backward of its own.
+//!
+//! Composed of burn operations, autodiff differentiates every step of a norm separately: the
+//! batch norm of the instance norm records 122 tensor operations per layer in a training step
+//! (47 forward, 75 backward, counted by burn-fusion's observer), a batch norm 100, a layer norm
+//! 54, and a GPU step's host time is mostly burn-fusion's server handling operations one by one.
+//! In closed form each gradient is two reductions and one element-wise pass over the input:
+//!
+//! - batch norm, `x̂ = (x - μ) σ⁻¹` over the rows and `y = γ x̂ + β`:
+//!   `dβ = Σ dy`, `dγ = Σ dy x̂`, `dx = γ σ⁻¹ (dy - mean dy - x̂ mean(dy x̂))`;
+//! - layer norm, the same over each row's channels with `g = γ dy` in place of `γ dy`;
+//! - the batch norm of the instance norm, `z = (x - μ) s` per sample and channel (`s = 1 /
+//!   sqrt(v + eps)`, `r = v s²` its variance), `σ⁻¹ = 1 / sqrt(mean_b r + bn_eps)` (its mean is zero
+//!   by construction), `y = γ σ⁻¹ z + β`: `dβ = Σ dy`, `dγ = σ⁻¹ Σ dy z` and
+//!   `dx = s γ σ⁻¹ (dy - m₁ - z (m₂ + k (1 - r)))`, with `m₁`, `m₂` the means of `dy` and `dy z` over
+//!   a sample's entries and `k = σ⁻² mean_b m₂`: the batch norm's backward followed by the instance
+//!   norm's, their constant terms cancelled.
+//!
+//! Inputs come with their rows in groups (`crate::rows`), and every sum over rows is taken in two
+//! levels. Every backend runs the same burn operations (the default bodies below), so fusion still
+//! merges them with their neighbours.
+
+use burn::backend::Dispatch;
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{
+    Autodiff, Backend, Flex, TensorMetadata, backend_extension, tensor::FloatTensor,
+};
+use burn::tensor::{Shape, Tensor};
+
+/// Batch norm with batch statistics of `x: [G, M, C]` (rows in groups), with the batch mean and
+/// biased variance `[C]`, without gradient: [`NormOps::batch_norm`].
+pub fn batch_norm(
+    x: Tensor<3>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    eps: f64,
+) -> (Tensor<3>, Tensor<1>, Tensor<1>) {
+    let (y, mean, var) = <Dispatch as NormOps>::batch_norm(
+        x.into_dispatch(),
+        gamma.into_dispatch(),
+        beta.into_dispatch(),
+        eps,
+    );
+    (
+        Tensor::from_dispatch(y),
+        Tensor::from_dispatch(mean),
+        Tensor::from_dispatch(var),
+    )
+}
+
+/// Layer norm over the channels of `x: [G, M, C]` (rows in groups): [`NormOps::layer_norm`].
+pub fn layer_norm(x: Tensor<3>, gamma: Tensor<1>, beta: Tensor<1>, eps: f64) -> Tensor<3> {
+    Tensor::from_dispatch(<Dispatch as NormOps>::layer_norm(
+        x.into_dispatch(),
+        gamma.into_dispatch(),
+        beta.into_dispatch(),
+        eps,
+    ))
+}
+
+/// The batch norm (batch statistics) of the instance norm of `x: [B, G, M, C]`, with the batch
+/// variance `[C]` of the instance norm, without gradient: [`NormOps::instance_batch_norm`].
+pub fn instance_batch_norm(
+    x: Tensor<4>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    eps: f64,
+    bn_eps: f64,
+) -> (Tensor<4>, Tensor<1>) {
+    let (y, batch_var) = <Dispatch as NormOps>::instance_batch_norm(
+        x.into_dispatch(),
+        gamma.into_dispatch(),
+        beta.into_dispatch(),
+        eps,
+        bn_eps,
+    );
+    (Tensor::from_dispatch(y), Tensor::from_dispatch(batch_var))
+}
+
+/// The operations, for every backend the network runs on.
+#[backend_extension(Flex, Cube: cfg(any(feature = "cuda", feature = "wgpu")), Autodiff)]
+pub trait NormOps: Backend {
+    /// Batch norm with batch statistics of `x: [G, M, C]` (its rows in `G` groups), `gamma` and
+    /// `beta: [C]`: the output, and the batch mean and biased variance `[C]` (for the running
+    /// estimates; they carry no gradient).
+    fn batch_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let f = Standard::<Self>::batch(x, gamma, beta, eps);
+        (f.y, f.mean, f.var)
+    }
+
+    /// Layer norm over the channels of `x: [G, M, C]` (its rows in `G` groups), `gamma` and
+    /// `beta: [C]`.
+    fn layer_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> FloatTensor<Self> {
+        Standard::<Self>::layer(x, gamma, beta, eps).y
+    }
+
+    /// `x: [B, G, M, C]` (each sample's entries in `G` groups of `M`), `gamma` and `beta: [C]`:
+    /// the batch norm (batch statistics) of the instance norm, and the batch variance `[C]` of the
+    /// instance norm (for the running estimate; it carries no gradient).
+    fn instance_batch_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+        bn_eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let f = InstanceBatch::<Self>::new(x, gamma, beta, eps, bn_eps);
+        (f.y, f.batch_var)
+    }
+}
+
+impl NormOps for Flex {}
+
+#[cfg(any(feature = "cuda", feature = "wgpu"))]
+impl NormOps for burn::backend::Cube {}
+
+/// Which axes a [`Standard`] norm normalises over.
+#[derive(Debug, Clone, Copy)]
+enum Over {
+    /// The rows, per channel (batch norm).
+    Rows,
+    /// The channels, per row (layer norm).
+    Channels,
+}
+
+/// A batch or layer norm's forward: its output, statistics (`[1, 1, C]` or `[G, M, 1]`), and what
+/// its backward needs.
+struct Standard<B: Backend> {
+    y: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    var: FloatTensor<B>,
+    saved: StandardSaved<B>,
+}
+
+/// `x̂ [G, M, C]`, `σ⁻¹` (`[1, 1, C]` or `[G, M, 1]`) and `γ` (`[1, 1, C]`).
+#[derive(Debug, Clone)]
+struct StandardSaved<B: Backend> {
+    over: Over,
+    normed: FloatTensor<B>,
+    inv_std: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+}
+
+impl<B: Backend> Standard<B> {
+    /// Its statistics `[C]`.
+    fn batch(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
+        let c = dims::<B, 3>(&x)[2];
+        let f = Self::new(Over::Rows, x, gamma, beta, eps);
+        let per_channel = |t| B::float_reshape(t, Shape::new([c]));
+        Self {
+            mean: per_channel(f.mean),
+            var: per_channel(f.var),
+            ..f
+        }
+    }
+
+    fn layer(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
+        Self::new(Over::Channels, x, gamma, beta, eps)
+    }
+
+    fn new(
+        over: Over,
+        x: FloatTensor<B>,
+        gamma: FloatTensor<B>,
+        beta: FloatTensor<B>,
+        eps: f64,
+    ) -> Self {
+        let [_, _, c] = dims::<B, 3>(&x);
+        let mean_of = |t: FloatTensor<B>| match over {
+            Over::Rows => mean_rows::<B>(t),
+            Over::Channels => B::float_mean_dim(t, 2),
+        };
+        let mean = mean_of(x.clone());
+        let centred = B::float_sub(x, mean.clone());
+        let var = mean_of(B::float_mul(centred.clone(), centred.clone()));
+        let inv_std = inverse_sqrt::<B>(var.clone(), eps);
+        let normed = B::float_mul(centred, inv_std.clone());
+        let per_channel = Shape::new([1, 1, c]);
+        let gamma = B::float_reshape(gamma, per_channel.clone());
+        let y = B::float_add(
+            B::float_mul(normed.clone(), gamma.clone()),
+            B::float_reshape(beta, per_channel),
+        );
+        Self {
+            y,
+            mean,
+            var,
+            saved: StandardSaved {
+                over,
+                normed,
+                inv_std,
+                gamma,
+            },
+        }
+    }
+}
+
+impl<B: Backend> StandardSaved<B> {
+    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        let [g, m, c] = dims::<B, 3>(&dy);
+        let rows = (g * m) as f64;
+        let dy_normed = B::float_mul(dy.clone(), self.normed.clone());
+        let d_gamma = sum_rows::<B>(dy_normed.clone());
+        let d_beta = sum_rows::<B>(dy.clone());
+        let (g_out, m1, m2, scale) = match self.over {
+            Over::Rows => {
+                let scale = B::float_mul(self.gamma, self.inv_std);
+                let m1 = B::float_div_scalar(d_beta.clone(), rows.into());
+                let m2 = B::float_div_scalar(d_gamma.clone(), rows.into());
+                (dy, m1, m2, scale)
+            }
+            Over::Channels => {
+                let g_out = B::float_mul(dy, self.gamma);
+                let m1 = B::float_mean_dim(g_out.clone(), 2);
+                let m2 = B::float_mean_dim(B::float_mul(g_out.clone(), self.normed.clone()), 2);
+                (g_out, m1, m2, self.inv_std)
+            }
+        };
+        let inner = B::float_sub(B::float_sub(g_out, m1), B::float_mul(self.normed, m2));
+        let per_channel = Shape::new([c]);
+        [
+            B::float_mul(inner, scale),
+            B::float_reshape(d_gamma, per_channel.clone()),
+            B::float_reshape(d_beta, per_channel),
+        ]
+    }
+}
+
+/// The batch norm of the instance norm's forward, and what its backward needs.
+struct InstanceBatch<B: Backend> {
+    y: FloatTensor<B>,
+    batch_var: FloatTensor<B>,
+    saved: InstanceBatchSaved<B>,
+}
+
+/// The instance norm `z [B, G, M, C]`, its `s` and `1 - r` (`[B, 1, 1, C]`), the batch norm's
+/// `σ⁻¹` and `γ` (`[1, 1, 1, C]`).
+#[derive(Debug, Clone)]
+struct InstanceBatchSaved<B: Backend> {
+    z: FloatTensor<B>,
+    s: FloatTensor<B>,
+    one_minus_r: FloatTensor<B>,
+    sigma_inv: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+}
+
+impl<B: Backend> InstanceBatch<B> {
+    fn new(
+        x: FloatTensor<B>,
+        gamma: FloatTensor<B>,
+        beta: FloatTensor<B>,
+        eps: f64,
+        bn_eps: f64,
+    ) -> Self {
+        let [_, _, _, c] = dims::<B, 4>(&x);
+        let per_channel = Shape::new([1, 1, 1, c]);
+        let mean = mean_rows::<B>(x.clone());
+        let centred = B::float_sub(x, mean);
+        let v = mean_rows::<B>(B::float_mul(centred.clone(), centred.clone()));
+        let s = inverse_sqrt::<B>(v, eps);
+        let z = B::float_mul(centred, s.clone());
+        // 1 - r = 1 - v / (v + eps) = eps s²
+        let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), eps.into());
+        let r = B::float_add_scalar(B::float_neg(one_minus_r.clone()), 1.0.into());
+        let batch_var = B::float_mean_dim(r, 0); // [1,1,1,C]
+        let sigma_inv = inverse_sqrt::<B>(batch_var.clone(), bn_eps);
+        let gamma = B::float_reshape(gamma, per_channel.clone());
+        let gain = B::float_mul(gamma.clone(), sigma_inv.clone());
+        let y = B::float_add(
+            B::float_mul(z.clone(), gain),
+            B::float_reshape(beta, per_channel),
+        );
+        Self {
+            y,
+            batch_var: B::float_reshape(batch_var, Shape::new([c])),
+            saved: InstanceBatchSaved {
+                z,
+                s,
+                one_minus_r,
+                sigma_inv,
+                gamma,
+            },
+        }
+    }
+}
+
+impl<B: Backend> InstanceBatchSaved<B> {
+    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        let [b, g, m, c] = dims::<B, 4>(&dy);
+        let entries = (g * m) as f64;
+        let m1 = mean_rows::<B>(dy.clone());
+        let m2 = mean_rows::<B>(B::float_mul(dy.clone(), self.z.clone()));
+        let sum_m2 = B::float_sum_dim(m2.clone(), 0);
+        let d_beta = B::float_mul_scalar(B::float_sum_dim(m1.clone(), 0), entries.into());
+        let d_gamma = B::float_mul(
+            B::float_mul_scalar(sum_m2.clone(), entries.into()),
+            self.sigma_inv.clone(),
+        );
+        let sigma_inv2 = B::float_mul(self.sigma_inv.clone(), self.sigma_inv.clone());
+        let k = B::float_mul_scalar(B::float_mul(sum_m2, sigma_inv2), (1.0 / b as f64).into());
+        let q = B::float_add(m2, B::float_mul(k, self.one_minus_r));
+        let scale = B::float_mul(self.s, B::float_mul(self.gamma, self.sigma_inv));
+        let inner = B::float_sub(B::float_sub(dy, m1), B::float_mul(self.z, q));
+        let per_channel = Shape::new([c]);
+        [
+            B::float_mul(inner, scale),
+            B::float_reshape(d_gamma, per_channel.clone()),
+            B::float_reshape(d_beta, per_channel),
+        ]
+    }
+}
+
+/// How a saved forward gives the gradients of the operation's three inputs (`x`, `gamma`,
+/// `beta`).
+trait Gradient<B: Backend>: Clone + Send + std::fmt::Debug + 'static {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3];
+}
+
+impl<B: Backend> Gradient<B> for StandardSaved<B> {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        StandardSaved::backward(self, dy)
+    }
+}
+
+impl<B: Backend> Gradient<B> for InstanceBatchSaved<B> {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        InstanceBatchSaved::backward(self, dy)
+    }
+}
+
+/// The autodiff step of a norm: its saved forward's [`Gradient`] to the three inputs.
+#[derive(Debug)]
+struct Step<S>(std::marker::PhantomData<S>);
+
+impl<B: Backend, S: Gradient<B>> Backward<B, 3> for Step<S> {
+    type State = S;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let dy = grads.consume::<B>(&ops.node);
+        for (parent, grad) in ops.parents.into_iter().zip(ops.state.backward(dy)) {
+            if let Some(node) = parent {
+                grads.register::<B>(node.id, grad);
+            }
+        }
+    }
+}
+
+/// Runs `forward` on the inner backend's `x`, `gamma` and `beta`, and records its output `y` with
+/// the saved state for the backward; `forward` returns `(y, saved, statistics)`.
+fn tracked<B: Backend, C: CheckpointStrategy, S: Gradient<B>, T>(
+    inputs: [FloatTensor<Autodiff<B, C>>; 3],
+    forward: impl FnOnce([FloatTensor<B>; 3]) -> (FloatTensor<B>, S, T),
+) -> (FloatTensor<Autodiff<B, C>>, T) {
+    let prep =
+        Step::<S>(std::marker::PhantomData).prepare::<C>(inputs.each_ref().map(|t| t.node()));
+    let (y, saved, stats) = forward(inputs.map(|t| t.into_primitive()));
+    let y = match prep.compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(saved, y),
+        OpsKind::UnTracked(prep) => prep.finish(y),
+    };
+    (y, stats)
+}
+
+impl<B: Backend, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
+    fn batch_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let (y, (mean, var)) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
+            let f = Standard::<B>::batch(x, gamma, beta, eps);
+            (f.y, f.saved, (f.mean, f.var))
+        });
+        (y, constant::<B, C>(mean), constant::<B, C>(var))
+    }
+
+    fn layer_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> FloatTensor<Self> {
+        tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
+            let f = Standard::<B>::layer(x, gamma, beta, eps);
+            (f.y, f.saved, ())
+        })
+        .0
+    }
+
+    fn instance_batch_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+        bn_eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (y, batch_var) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
+            let f = InstanceBatch::<B>::new(x, gamma, beta, eps, bn_eps);
+            (f.y, f.saved, f.batch_var)
+        });
+        (y, constant::<B, C>(batch_var))
+    }
+}
+
+/// A statistic as an autodiff tensor without gradient.
+fn constant<B: Backend, C: CheckpointStrategy>(t: FloatTensor<B>) -> FloatTensor<Autodiff<B, C>> {
+    FloatTensor::<Autodiff<B, C>>::new(t)
+}
+
+/// The mean of `x: [.., G, M, C]` over its `G M` rows (the two axes before the last), in two
+/// levels: `[.., 1, 1, C]`.
+fn mean_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+    let d = x.shape().num_dims();
+    B::float_mean_dim(B::float_mean_dim(x, d - 2), d - 3)
+}
+
+/// The same sum, `[.., 1, 1, C]`.
+fn sum_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+    let d = x.shape().num_dims();
+    B::float_sum_dim(B::float_sum_dim(x, d - 2), d - 3)
+}
+
+/// `1 / sqrt(v + eps)`.
+fn inverse_sqrt<B: Backend>(v: FloatTensor<B>, eps: f64) -> FloatTensor<B> {
+    B::float_powf_scalar(B::float_add_scalar(v, eps.into()), (-0.5).into())
+}
+
+fn dims<B: Backend, const D: usize>(x: &FloatTensor<B>) -> [usize; D] {
+    let shape = x.shape();
+    assert_eq!(
+        shape.num_dims(),
+        D,
+        "a norm's input of {shape:?}, not of rank {D}"
+    );
+    std::array::from_fn(|i| shape[i])
+}
