@@ -115,7 +115,7 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
         tee "$OUT/tuned_bench.txt" ;;
     base)
       # The same fixed-seed steps with the earlier build: its timing, and losses that must agree.
-      timeout 120 $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
+      timeout ${BASE_LIMIT:-120} $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
     profile)
       # Every kernel timed (cubecl's profiler syncs after each), summed by name over the steps.

@@ -402,15 +402,34 @@ fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_trai
 
 #[test]
 fn batch_norm_over_axis_1_equals_channels_last_batch_norm_of_the_transpose() {
+    use burn::module::Param;
     use corrmoe_model::layers::BatchNorm;
     let device = Device::flex().autodiff();
     let (b, c, l) = (3, 5, 7);
     let x = tensor3(&random(4, b * c * l), [b, c, l], &device);
-    let (by_axis, last) = (BatchNorm::new(c, &device), BatchNorm::new(c, &device));
-    // training: batch statistics, and the running estimates they update
-    let got = values(by_axis.forward_axis1(x.clone()));
-    let want = values(last.forward(x.clone().swap_dims(1, 2)).swap_dims(1, 2));
-    assert_close("training", &got, &want, 1e-5);
+    let [gamma, beta] = affine_params(5, c, &device);
+    let with_params = || {
+        let mut bn = BatchNorm::new(c, &device);
+        (bn.gamma, bn.beta) = (
+            Param::from_tensor(gamma.clone()),
+            Param::from_tensor(beta.clone()),
+        );
+        bn
+    };
+    let (by_axis, last) = (with_params(), with_params());
+    let params = |bn: &BatchNorm| [bn.gamma.val(), bn.beta.val()];
+    // training: batch statistics with their gradients, and the running estimates they update
+    assert_same_gradients(
+        x.clone(),
+        |x| (by_axis.forward_axis1(x), params(&by_axis)),
+        |x| {
+            (
+                last.forward(x.swap_dims(1, 2)).swap_dims(1, 2),
+                params(&last),
+            )
+        },
+        1e-4,
+    );
     let running = |bn: &BatchNorm| -> Vec<f32> {
         let v = bn.running_var.value_sync();
         let m = bn.running_mean.value_sync();

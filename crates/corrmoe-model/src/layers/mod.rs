@@ -58,46 +58,33 @@ impl BatchNorm {
 
     /// [`Self::forward`] of `x: [G, M, C]`, the rows in `G` groups (`crate::rows`).
     pub fn forward_in_groups(&self, x: Tensor<3>) -> Tensor<3> {
-        let [g, m, c] = x.dims();
-        if self.uses_batch_stats(&x) {
-            let (y, mean, var) =
-                norm_ops::batch_norm(x, self.gamma.val(), self.beta.val(), self.eps);
-            self.track(Some(mean), var, g * m);
-            return y;
-        }
-        let (mean, var) = self.running(&x.device());
-        let per_channel = |t: Tensor<1>| t.reshape([1, 1, c]);
-        (x - per_channel(mean)) / per_channel((var + self.eps).sqrt())
-            * per_channel(self.gamma.val())
-            + per_channel(self.beta.val())
+        self.forward_on_axis(x, 2)
     }
 
     /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
     /// 0.22.1's fusion got the backward of the transposed form wrong (the order-aware filter's
     /// gradients on the GPU were off by 10^4, then NaN).
     pub fn forward_axis1(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, c, l] = x.dims();
-        let (mean, var) = match self.uses_batch_stats(&x) {
-            true => {
-                let mean = x.clone().mean_dim(2).mean_dim(0); // [1,C,1]
-                let var = (x.clone() - mean.clone())
-                    .powi_scalar(2)
-                    .mean_dim(2)
-                    .mean_dim(0);
-                self.track(
-                    Some(mean.clone().reshape([c])),
-                    var.clone().reshape([c]),
-                    b * l,
-                );
-                (mean, var)
-            }
-            false => {
-                let (mean, var) = self.running(&x.device());
-                (mean.reshape([1, c, 1]), var.reshape([1, c, 1]))
-            }
-        };
-        (x - mean) / (var + self.eps).sqrt() * self.gamma.val().reshape([1, c, 1])
-            + self.beta.val().reshape([1, c, 1])
+        self.forward_on_axis(x, 1)
+    }
+
+    /// Batch norm of `x` with the channels on `axis` (1 or 2).
+    fn forward_on_axis(&self, x: Tensor<3>, axis: usize) -> Tensor<3> {
+        let c = x.dims()[axis];
+        if self.uses_batch_stats(&x) {
+            let rows = x.shape().num_elements() / c;
+            let (gamma, beta) = (self.gamma.val(), self.beta.val());
+            let (y, mean, var) = norm_ops::batch_norm(x, gamma, beta, self.eps, axis);
+            self.track(Some(mean), var, rows);
+            return y;
+        }
+        let (mean, var) = self.running(&x.device());
+        let mut dims = [1; 3];
+        dims[axis] = c;
+        let per_channel = |t: Tensor<1>| t.reshape(dims);
+        (x - per_channel(mean)) / per_channel((var + self.eps).sqrt())
+            * per_channel(self.gamma.val())
+            + per_channel(self.beta.val())
     }
 
     /// The batch norm of the instance norm (no affine parameters, as `InstanceNorm2d`: each

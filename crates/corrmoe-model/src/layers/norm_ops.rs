@@ -29,19 +29,22 @@ use burn::backend::{
 };
 use burn::tensor::{Shape, Tensor};
 
-/// Batch norm with batch statistics of `x: [G, M, C]` (rows in groups), with the batch mean and
-/// biased variance `[C]`, without gradient: [`NormOps::batch_norm`].
+/// Batch norm with batch statistics of `x: [G, M, C]` (rows in groups; `channel_axis` 2) or
+/// `[B, C, L]` (1), with the batch mean and biased variance `[C]`, without gradient:
+/// [`NormOps::batch_norm`].
 pub fn batch_norm(
     x: Tensor<3>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
     eps: f64,
+    channel_axis: usize,
 ) -> (Tensor<3>, Tensor<1>, Tensor<1>) {
     let (y, mean, var) = <Dispatch as NormOps>::batch_norm(
         x.into_dispatch(),
         gamma.into_dispatch(),
         beta.into_dispatch(),
         eps,
+        channel_axis,
     );
     (
         Tensor::from_dispatch(y),
@@ -82,16 +85,17 @@ pub fn instance_batch_norm(
 /// The operations, for every backend the network runs on.
 #[backend_extension(Flex, Cube: cfg(any(feature = "cuda", feature = "wgpu")), Autodiff)]
 pub trait NormOps: Backend {
-    /// Batch norm with batch statistics of `x: [G, M, C]` (its rows in `G` groups), `gamma` and
-    /// `beta: [C]`: the output, and the batch mean and biased variance `[C]` (for the running
-    /// estimates; they carry no gradient).
+    /// Batch norm with batch statistics of `x`, `[G, M, C]` (its rows in `G` groups) or `[B, C,
+    /// L]` (`channel_axis` 2 or 1), `gamma` and `beta: [C]`: the output, and the batch mean and
+    /// biased variance `[C]` (for the running estimates; they carry no gradient).
     fn batch_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
+        channel_axis: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let f = Standard::<Self>::batch(x, gamma, beta, eps);
+        let f = Standard::<Self>::batch(x, gamma, beta, eps, channel_axis);
         (f.y, f.mean, f.var)
     }
 
@@ -126,17 +130,61 @@ impl NormOps for Flex {}
 #[cfg(any(feature = "cuda", feature = "wgpu"))]
 impl NormOps for burn::backend::Cube {}
 
-/// Which axes a [`Standard`] norm normalises over.
+/// Which axes a [`Standard`] norm normalises over, of `x: [G, M, C]` or `[B, C, L]`.
 #[derive(Debug, Clone, Copy)]
 enum Over {
-    /// The rows, per channel (batch norm).
+    /// The rows `G M` of `[G, M, C]`, per channel (batch norm, channels last).
     Rows,
-    /// The channels, per row (layer norm).
+    /// Axes 0 and 2 of `[B, C, L]`, per channel of axis 1 (batch norm).
+    Axis1,
+    /// The channels of `[G, M, C]`, per row (layer norm).
     Channels,
 }
 
-/// A batch or layer norm's forward: its output, statistics (`[1, 1, C]` or `[G, M, 1]`), and what
-/// its backward needs.
+impl Over {
+    /// The axis of `gamma` and `beta`.
+    fn channel_axis(self) -> usize {
+        match self {
+            Over::Axis1 => 1,
+            Over::Rows | Over::Channels => 2,
+        }
+    }
+
+    /// The other two axes, inner first: the sums of the parameters' gradients run over them.
+    fn shared_axes(self) -> [usize; 2] {
+        match self {
+            Over::Axis1 => [2, 0],
+            Over::Rows | Over::Channels => [1, 0],
+        }
+    }
+
+    /// The shape of a per-channel tensor (`gamma`, a batch statistic) against `x`.
+    fn per_channel(self, c: usize) -> Shape {
+        let mut dims = [1; 3];
+        dims[self.channel_axis()] = c;
+        Shape::new(dims)
+    }
+
+    /// The mean over the normalised axes: the shared ones in two levels, or the channels.
+    fn mean<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
+        match self {
+            Over::Rows | Over::Axis1 => {
+                let [inner, outer] = self.shared_axes();
+                B::float_mean_dim(B::float_mean_dim(t, inner), outer)
+            }
+            Over::Channels => B::float_mean_dim(t, 2),
+        }
+    }
+
+    /// The sum over the shared axes, in two levels.
+    fn sum_shared<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
+        let [inner, outer] = self.shared_axes();
+        B::float_sum_dim(B::float_sum_dim(t, inner), outer)
+    }
+}
+
+/// A batch or layer norm's forward: its output, statistics (per channel, or `[G, M, 1]` per row),
+/// and what its backward needs.
 struct Standard<B: Backend> {
     y: FloatTensor<B>,
     mean: FloatTensor<B>,
@@ -144,7 +192,7 @@ struct Standard<B: Backend> {
     saved: StandardSaved<B>,
 }
 
-/// `x̂ [G, M, C]`, `σ⁻¹` (`[1, 1, C]` or `[G, M, 1]`) and `γ` (`[1, 1, C]`).
+/// `x̂`, `σ⁻¹` and `γ` (per channel, as [`Over::per_channel`]).
 #[derive(Debug, Clone)]
 struct StandardSaved<B: Backend> {
     over: Over,
@@ -154,10 +202,21 @@ struct StandardSaved<B: Backend> {
 }
 
 impl<B: Backend> Standard<B> {
-    /// Its statistics `[C]`.
-    fn batch(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
-        let c = dims::<B, 3>(&x)[2];
-        let f = Self::new(Over::Rows, x, gamma, beta, eps);
+    /// A batch norm with the channels on `channel_axis` (1 or 2); its statistics `[C]`.
+    fn batch(
+        x: FloatTensor<B>,
+        gamma: FloatTensor<B>,
+        beta: FloatTensor<B>,
+        eps: f64,
+        channel_axis: usize,
+    ) -> Self {
+        let over = match channel_axis {
+            1 => Over::Axis1,
+            2 => Over::Rows,
+            _ => panic!("batch_norm: channels on axis {channel_axis}, not 1 or 2"),
+        };
+        let c = dims::<B, 3>(&x)[channel_axis];
+        let f = Self::new(over, x, gamma, beta, eps);
         let per_channel = |t| B::float_reshape(t, Shape::new([c]));
         Self {
             mean: per_channel(f.mean),
@@ -177,21 +236,16 @@ impl<B: Backend> Standard<B> {
         beta: FloatTensor<B>,
         eps: f64,
     ) -> Self {
-        let [_, _, c] = dims::<B, 3>(&x);
-        let mean_of = |t: FloatTensor<B>| match over {
-            Over::Rows => mean_rows::<B>(t),
-            Over::Channels => B::float_mean_dim(t, 2),
-        };
-        let mean = mean_of(x.clone());
+        let c = dims::<B, 3>(&x)[over.channel_axis()];
+        let mean = over.mean::<B>(x.clone());
         let centred = B::float_sub(x, mean.clone());
-        let var = mean_of(B::float_mul(centred.clone(), centred.clone()));
+        let var = over.mean::<B>(B::float_mul(centred.clone(), centred.clone()));
         let inv_std = inverse_sqrt::<B>(var.clone(), eps);
         let normed = B::float_mul(centred, inv_std.clone());
-        let per_channel = Shape::new([1, 1, c]);
-        let gamma = B::float_reshape(gamma, per_channel.clone());
+        let gamma = B::float_reshape(gamma, over.per_channel(c));
         let y = B::float_add(
             B::float_mul(normed.clone(), gamma.clone()),
-            B::float_reshape(beta, per_channel),
+            B::float_reshape(beta, over.per_channel(c)),
         );
         Self {
             y,
@@ -210,16 +264,17 @@ impl<B: Backend> Standard<B> {
 impl<B: Backend> StandardSaved<B> {
     /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
-        let [g, m, c] = dims::<B, 3>(&dy);
-        let rows = (g * m) as f64;
-        let dy_normed = B::float_mul(dy.clone(), self.normed.clone());
-        let d_gamma = sum_rows::<B>(dy_normed.clone());
-        let d_beta = sum_rows::<B>(dy.clone());
-        let (g_out, m1, m2, scale) = match self.over {
-            Over::Rows => {
+        let over = self.over;
+        let shape = dy.shape();
+        let c = shape[over.channel_axis()];
+        let shared = (shape.num_elements() / c) as f64;
+        let d_gamma = over.sum_shared::<B>(B::float_mul(dy.clone(), self.normed.clone()));
+        let d_beta = over.sum_shared::<B>(dy.clone());
+        let (g_out, m1, m2, scale) = match over {
+            Over::Rows | Over::Axis1 => {
                 let scale = B::float_mul(self.gamma, self.inv_std);
-                let m1 = B::float_div_scalar(d_beta.clone(), rows.into());
-                let m2 = B::float_div_scalar(d_gamma.clone(), rows.into());
+                let m1 = B::float_div_scalar(d_beta.clone(), shared.into());
+                let m2 = B::float_div_scalar(d_gamma.clone(), shared.into());
                 (dy, m1, m2, scale)
             }
             Over::Channels => {
@@ -381,9 +436,10 @@ impl<B: Backend, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
+        channel_axis: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (y, (mean, var)) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let f = Standard::<B>::batch(x, gamma, beta, eps);
+            let f = Standard::<B>::batch(x, gamma, beta, eps, channel_axis);
             (f.y, f.saved, (f.mean, f.var))
         });
         (y, constant::<B, C>(mean), constant::<B, C>(var))
@@ -427,12 +483,6 @@ fn constant<B: Backend, C: CheckpointStrategy>(t: FloatTensor<B>) -> FloatTensor
 fn mean_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
     let d = x.shape().num_dims();
     B::float_mean_dim(B::float_mean_dim(x, d - 2), d - 3)
-}
-
-/// The same sum, `[.., 1, 1, C]`.
-fn sum_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
-    let d = x.shape().num_dims();
-    B::float_sum_dim(B::float_sum_dim(x, d - 2), d - 3)
 }
 
 /// `1 / sqrt(v + eps)`.
