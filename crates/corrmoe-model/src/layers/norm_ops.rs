@@ -3,7 +3,8 @@
 //! Composed of burn operations, autodiff differentiates every step of a norm separately: the
 //! batch norm of the instance norm records 122 tensor operations per layer in a training step
 //! (47 forward, 75 backward, counted by burn-fusion's observer), a batch norm 100, a layer norm
-//! 54, and a GPU step's host time is mostly burn-fusion's server handling operations one by one.
+//! 54, and a GPU step's host time is mostly burn-fusion's server handling operations one by one
+//! (docs/performance.md, the norms' own backward).
 //! In closed form each gradient is two reductions and one element-wise pass over the input:
 //!
 //! - batch norm, `x̂ = (x - μ) σ⁻¹` over the rows and `y = γ x̂ + β`:
