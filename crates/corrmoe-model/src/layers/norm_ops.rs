@@ -262,8 +262,7 @@ impl<B: Backend> Standard<B> {
     }
 }
 
-impl<B: Backend> StandardSaved<B> {
-    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
+impl<B: Backend> Gradient<B> for StandardSaved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
         let over = self.over;
         let shape = dy.shape();
@@ -353,8 +352,7 @@ impl<B: Backend> InstanceBatch<B> {
     }
 }
 
-impl<B: Backend> InstanceBatchSaved<B> {
-    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
+impl<B: Backend> Gradient<B> for InstanceBatchSaved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
         let [b, g, m, c] = dims::<B, 4>(&dy);
         let entries = (g * m) as f64;
@@ -381,21 +379,9 @@ impl<B: Backend> InstanceBatchSaved<B> {
 }
 
 /// How a saved forward gives the gradients of the operation's three inputs (`x`, `gamma`,
-/// `beta`).
+/// `beta`) for the output's gradient `dy`.
 trait Gradient<B: Backend>: Clone + Send + std::fmt::Debug + 'static {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3];
-}
-
-impl<B: Backend> Gradient<B> for StandardSaved<B> {
-    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
-        StandardSaved::backward(self, dy)
-    }
-}
-
-impl<B: Backend> Gradient<B> for InstanceBatchSaved<B> {
-    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
-        InstanceBatchSaved::backward(self, dy)
-    }
 }
 
 /// The autodiff step of a norm: its saved forward's [`Gradient`] to the three inputs.
