@@ -590,6 +590,7 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
     let tmp = lavapipe_dir();
     let mut args = vec![
         "bench", "--device", "wgpu", "--batch", "2", "--n", "64", "--steps", "2", "--warmup", "3",
+        "--blocks", "8",
     ];
     for set in TINY_MODEL {
         args.extend(["--set", set]);
@@ -618,4 +619,21 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
         .unwrap_or_else(|| panic!("no operation count in\n{text}"));
     assert!(ops > 1000, "{ops} operations per step in\n{text}");
     assert!(first.contains("ms main thread"), "{first}");
+    assert!(first.contains("ms fusion's server"), "{first}");
+    // --blocks: the kinds of block fusion's server spent the most time in, products among them
+    let table = text
+        .split_once("fusion's blocks by kind")
+        .unwrap_or_else(|| panic!("no table of blocks in\n{text}"))
+        .1;
+    // the rows after the header (`|---|..` does not end in " |")
+    let rows: Vec<&str> = table
+        .lines()
+        .filter(|l| l.ends_with(" |"))
+        .skip(1)
+        .collect();
+    assert!(rows.len() == 8, "{rows:?}");
+    assert!(
+        rows.iter().any(|r| r.ends_with("| Float.Matmul |")),
+        "{rows:?}"
+    );
 }

@@ -96,12 +96,14 @@ fn same_pose_error(est: Option<Pose>, gt: &Pose, eval: &Value, what: &str) {
                 eval["translation_deg"].as_f64(),
             );
             let r = r.unwrap_or_else(|| panic!("{what}: eval failed, prune did not"));
+            // within f32's resolution of an angle (1e-7 rad is 6e-6 degrees): the two commands
+            // run the network on different batches, whose sums round differently
             assert!(
-                (e.rotation - r).abs() < 1e-6,
+                (e.rotation - r).abs() < 2e-5,
                 "{what}: {} vs {r}",
                 e.rotation
             );
-            assert!((e.translation - t.unwrap()).abs() < 1e-6, "{what}");
+            assert!((e.translation - t.unwrap()).abs() < 2e-5, "{what}");
         }
     }
 }

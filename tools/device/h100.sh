@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile phases torch train pretrain real nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile blocks phases torch train pretrain real nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz, and the build with autotuning for the
 # stage `tuned` at .device/bin/autotune.xz) and a copy of ../shared/tools/torch-ref at
@@ -124,6 +124,11 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
         --steps ${PROFILE_STEPS:-2} --warmup 1 >/dev/null 2>&1
       cubecl_toml
       python3 tools/device/profile_summary.py /tmp/profile.log | tee "$OUT/profile.txt" ;;
+    blocks)
+      # Fusion's blocks by kind, with the time its server spent in each (bench --blocks), and the
+      # server's time in blocks against its time taking in the operations.
+      timeout ${BLOCKS_LIMIT:-100} $BIN bench --device cuda --batch 32 --n 2000 --steps 3 --warmup 3 \
+        --blocks ${BLOCKS_TOP:-40} 2>&1 | grep -v "^bench: \(infer\|prune\)" | tee "$OUT/blocks.txt" ;;
     phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;

@@ -52,6 +52,10 @@ pub struct BenchArgs {
     /// Also write the table as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// On the GPU backends, also list the N kinds of block (fused kernels, operations run alone)
+    /// that took fusion's server the most time in the timed training steps.
+    #[arg(long, default_value_t = 0)]
+    pub blocks: usize,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -108,7 +112,7 @@ fn timed<S>(
             mark = Some(to);
         }
         eprintln!(
-            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.1} s since launch{kernels}; {cost})",
+            "bench: {what} {}/{}{kind}: {elapsed:.1} ms ({:.3} s since launch{kernels}; {cost})",
             step + 1,
             args.warmup + args.steps,
             launched().elapsed().as_secs_f64()
@@ -132,8 +136,36 @@ fn median_cost(costs: &[HostCost]) -> HostCost {
     HostCost {
         main_ms: of(|c| c.main_ms),
         servers_ms: of(|c| c.servers_ms),
+        fusion_ms: of(|c| c.fusion_ms),
         ops: of(|c| c.ops as f64) as u64,
         blocks: of(|c| c.blocks as f64) as u64,
+        blocks_ms: of(|c| c.blocks_ms),
+    }
+}
+
+/// `--blocks N`: the kinds of block that took fusion's server the most time in the timed training
+/// steps, per step, with the share of all blocks' time.
+fn print_block_kinds(meter: &HostMeter, args: &BenchArgs) {
+    let kinds = meter.block_kinds();
+    if args.blocks == 0 || kinds.is_empty() {
+        return;
+    }
+    let steps = args.steps as f64;
+    let total: f64 = kinds.iter().map(|k| k.2).sum();
+    println!(
+        "\nfusion's blocks by kind, per timed training step ({:.1} ms in all):",
+        total / steps
+    );
+    println!("| server ms | share | blocks | us/block | kind |\n|---|---|---|---|---|");
+    for (kind, n, ms) in kinds.iter().take(args.blocks) {
+        println!(
+            "| {:.2} | {:.1} % | {:.0} | {:.1} | {} |",
+            ms / steps,
+            100.0 * ms / total,
+            *n as f64 / steps,
+            1e3 * ms / *n as f64,
+            kind.chars().take(160).collect::<String>()
+        );
     }
 }
 
@@ -340,6 +372,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         &meter,
         model,
         |model, timed| {
+            meter.record_block_kinds(timed && args.blocks > 0);
             let noise = sampler.sample(b, &mut rng);
             let (model, report) = if args.phases {
                 let t = Instant::now();
@@ -373,6 +406,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let train_ms = median(train.ms);
     let train_host = median_cost(&train.host);
     let kernels = train.kernels;
+    meter.record_block_kinds(false);
 
     let eval_model = train.state.valid();
     let xs1 = Tensor::<3>::from_data(
@@ -422,8 +456,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         println!("| - all-reduce, checks, read-back, adam | {update:.1} | | |");
     }
     println!(
-        "| - host CPU: main thread / device threads | {:.1} / {:.1} | | |",
-        train_host.main_ms, train_host.servers_ms
+        "| - host CPU: main thread / device threads (fusion's server) | {:.1} / {:.1} ({:.1}) | | |",
+        train_host.main_ms, train_host.servers_ms, train_host.fusion_ms
     );
     println!(
         "| prune (B={b} pairs per pass + poses) | {prune_ms:.1} | {prune_pairs_s:.2} pairs/s | {} |",
@@ -434,7 +468,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "operations per training step: {} recorded, run in {} blocks (fused kernels or single operations)",
             train_host.ops, train_host.blocks
         );
+        println!(
+            "fusion's server ran them in {:.1} ms of the step (median) and used {:.1} ms of CPU in all: the rest went to taking in the operations",
+            train_host.blocks_ms, train_host.fusion_ms
+        );
     }
+    print_block_kinds(&meter, args);
     println!(
         "losses over timed steps: first {:.4}, last {:.4}",
         losses[0],
@@ -447,6 +486,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "prune_ms": prune_ms, "prune_pairs_per_s": prune_pairs_s, "losses": losses,
             "train_host_main_ms": train_host.main_ms, "train_host_servers_ms": train_host.servers_ms,
             "train_ops": train_host.ops, "train_blocks": train_host.blocks,
+            "train_host_blocks_ms": train_host.blocks_ms, "train_host_fusion_ms": train_host.fusion_ms,
         });
         if log.is_some() {
             json["train_kernels_compiled"] = kernels.compiled.len().into();
