@@ -473,6 +473,7 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
     for row in [
         "| train step (fwd+loss+bwd+reduce+adam) |",
         "| infer (B=1) |",
+        "| - the closing sync's wait for the device |",
         "| prune (B=2",
         // each step is reported as it ends, so a long first (compiling) step is not silent
         "bench: train 1/2 (warm-up):",
@@ -486,6 +487,10 @@ fn bench_prints_its_table_and_json_with_overrides_on_the_default_model() {
         serde_json::from_str(&std::fs::read_to_string(tmp.path().join("b.json")).unwrap()).unwrap();
     assert!(json["train_ms"].as_f64().unwrap() > 0.0, "{json}");
     assert!(json["prune_pairs_per_s"].as_f64().unwrap() > 0.0, "{json}");
+    assert!(
+        json["train_closing_sync_ms"].as_f64().unwrap() >= 0.0,
+        "{json}"
+    );
     assert_eq!(json["losses"].as_array().unwrap().len(), 1);
     let bad = failed(&launch(
         &["bench", "--set", "model.dispatch=\"fast\""],

@@ -363,6 +363,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let mut losses = Vec::new();
     // With --phases each half of the step ends in a device sync: the split, at some cost to it.
     let mut phases = [Vec::new(), Vec::new()];
+    // How long the step's closing sync waits for the device: the work still queued when the
+    // host has recorded the whole step.
+    let mut closing = Vec::new();
     let sync = || plain.sync().map_err(|e| anyhow::anyhow!("{e:?}"));
     let meter = HostMeter::install();
     let train = timed(
@@ -390,9 +393,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             } else {
                 step.run(model, &batch, &noise, 1, exp.train.lr, false, &mut Solo)?
             };
+            let t = Instant::now();
             sync()?;
             if timed {
                 losses.push(report.loss);
+                closing.push(t.elapsed().as_secs_f64() * 1e3);
             }
             Ok(model)
         },
@@ -402,6 +407,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         .filter(|p| !p.is_empty())
         .map(median)
         .collect();
+    let closing_ms = median(closing);
     let train_peak = peak_gib(&plain);
     let train_ms = median(train.ms);
     let train_host = median_cost(&train.host);
@@ -455,6 +461,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         println!("| - forward + losses + backward | {grads:.1} | | |");
         println!("| - all-reduce, checks, read-back, adam | {update:.1} | | |");
     }
+    println!("| - the closing sync's wait for the device | {closing_ms:.1} | | |");
     println!(
         "| - host CPU: main thread / device threads (fusion's server) | {:.1} / {:.1} ({:.1}) | | |",
         train_host.main_ms, train_host.servers_ms, train_host.fusion_ms
@@ -487,6 +494,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             "train_host_main_ms": train_host.main_ms, "train_host_servers_ms": train_host.servers_ms,
             "train_ops": train_host.ops, "train_blocks": train_host.blocks,
             "train_host_blocks_ms": train_host.blocks_ms, "train_host_fusion_ms": train_host.fusion_ms,
+            "train_closing_sync_ms": closing_ms,
         });
         if log.is_some() {
             json["train_kernels_compiled"] = kernels.compiled.len().into();
