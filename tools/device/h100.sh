@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile blocks phases torch train pretrain real nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile blocks phases waits alloc ncu torch train pretrain real nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz, and the build with autotuning for the
 # stage `tuned` at .device/bin/autotune.xz) and a copy of ../shared/tools/torch-ref at
@@ -132,6 +132,31 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
     phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;
+    waits)
+      # Where the host's threads wait in the timed training steps (tools/device/waits.py samples
+      # /proc: the device images have no perf), with cubecl's memory and streaming loggers on
+      # stderr, counted per step: new pages, pool cleanups, waits between streams.
+      cubecl_toml "$(printf '[memory.logger]\nlevel = "basic"\nstderr = true\n[streaming.logger]\nlevel = "basic"\nstderr = true\n')"
+      timeout ${WAITS_LIMIT:-150} python3 tools/device/waits.py --from 'bench: train 4/' \
+        --to 'bench: infer 1/' --log /tmp/waits.log -- $BIN bench --device cuda --batch 32 --n 2000 \
+        --steps 6 --warmup 3 2>&1 | tee "$OUT/waits.txt"
+      cubecl_toml ;;
+    alloc)
+      # cubecl's CUDA pools on CUDA's stream-ordered allocator instead of its default synchronous
+      # one (cuMemAlloc/cuMemFree, whose free waits for the whole device).
+      cubecl_toml "$(printf '[memory.cuda]\nallocator = "async"\n')"
+      timeout ${ALLOC_LIMIT:-100} $BIN bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
+        --json "$OUT/alloc_bench.json" 2>&1 | tee "$OUT/alloc_bench.txt"
+      cubecl_toml ;;
+    ncu)
+      # Every kernel's own GPU time (Nsight Compute, one metric, kernels serialised, no cache
+      # flush or clock lock) over bench's passes, one warm-up and NCU_STEPS timed steps each; the
+      # launches in order come back as ncu.csv.xz (tools/device/ncu_summary.py splits them by pass).
+      ncu=$(command -v ncu || ls /usr/local/cuda*/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
+      timeout ${NCU_LIMIT:-400} "$ncu" --metrics gpu__time_duration.sum --launch-count ${NCU_LAUNCHES:-12000} --cache-control none \
+        --clock-control none --csv --page raw --log-file /tmp/ncu.csv $BIN bench --device cuda \
+        --batch 32 --n 2000 --steps ${NCU_STEPS:-1} --warmup 1 2>&1 | grep -v "^bench: \(infer\|prune\)" | tail -20 | tee "$OUT/ncu.txt"
+      xz -T0 -6 -c /tmp/ncu.csv > "$OUT/ncu.csv.xz"; ls -la /tmp/ncu.csv | tee -a "$OUT/ncu.txt" ;;
     torch)
       # CLNet's own files for the mode clnet (never committed): carried in .device/peers/clnet.
       export CLNET_PEER_DIR="${CLNET_PEER_DIR:-$PWD/.device/peers/clnet}"

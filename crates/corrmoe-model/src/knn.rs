@@ -53,10 +53,22 @@ fn top_k_by_selection(scores: Tensor<3>, k: usize) -> Tensor<3, Int> {
 
 /// Rows of `x: [B, N, C]` at `idx: [B, N, k]` (indices within each sample): `[B, N, k, C]`.
 /// Differentiable with respect to `x` (the backward is a scatter-add).
+///
+/// On the cubecl backends a `gather` along the points with the indices broadcast over the
+/// channels: autodiff's backward of a `select` is a `select_assign`, which burn-cubecl 0.22 runs
+/// with one thread per channel, each looping over all `B N k` rows (two launches of 109 ms in a
+/// 491 ms training step on an H100 at B=32, N=2000), while that of `gather` is a `scatter`, one
+/// atomic add per element. The flex backend keeps the `select` of the flattened rows, 5-9 % faster
+/// there on the whole training step.
 pub fn gather_neighbours(x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
     let [b, n, c] = x.dims();
     let k = idx.dims()[2];
-    let offset = Tensor::<1, Int>::arange(0..b as i64, &x.device()).reshape([b, 1, 1]) * n as i64;
-    let flat = (idx + offset).reshape([b * n * k]);
-    x.reshape([b * n, c]).select(0, flat).reshape([b, n, k, c])
+    if x.device().without_autodiff() == Device::flex() {
+        let offset =
+            Tensor::<1, Int>::arange(0..b as i64, &x.device()).reshape([b, 1, 1]) * n as i64;
+        let flat = (idx + offset).reshape([b * n * k]);
+        return x.reshape([b * n, c]).select(0, flat).reshape([b, n, k, c]);
+    }
+    let idx = idx.reshape([b, n * k, 1]).expand([b, n * k, c]);
+    x.gather(1, idx).reshape([b, n, k, c])
 }

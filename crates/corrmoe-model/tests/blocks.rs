@@ -66,6 +66,46 @@ fn knn_equals_brute_force() {
     }
 }
 
+/// `gather_neighbours` on `device` against indexing on the host: the rows it picks, and its
+/// gradient, where each row receives the sum of the probe over the slots that picked it.
+fn gather_neighbours_indexes_and_scatter_adds(device: Device) {
+    let (b, n, c, k) = (2, 7, 3, 5);
+    let xs = random(4, b * n * c);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let idx: Vec<i64> = (0..b * n * k)
+        .map(|_| rng.random_range(0..n as i64))
+        .collect();
+    let probe = random(6, b * n * k * c);
+    let ad = device.autodiff();
+    let x = tensor3(&xs, [b, n, c], &ad).require_grad();
+    let picks = Tensor::<3, Int>::from_data(TensorData::new(idx.clone(), [b, n, k]), &ad);
+    let out = gather_neighbours(x.clone(), picks);
+    let weights = Tensor::<4>::from_data(TensorData::new(probe.clone(), [b, n, k, c]), &ad);
+    let g = (out.clone() * weights).sum().backward();
+    let (mut rows, mut grad) = (vec![0.0; b * n * k * c], vec![0.0; b * n * c]);
+    for (slot, &j) in idx.iter().enumerate() {
+        let from = (slot / (n * k) * n + j as usize) * c;
+        for ch in 0..c {
+            rows[slot * c + ch] = xs[from + ch];
+            grad[from + ch] += probe[slot * c + ch];
+        }
+    }
+    assert_eq!(values(out), rows, "the picked rows");
+    assert_close("d/dx", &values(x.grad(&g).unwrap()), &grad, 1e-5);
+}
+
+#[test]
+fn gather_neighbours_on_the_cpu() {
+    gather_neighbours_indexes_and_scatter_adds(Device::flex());
+}
+
+/// The cubecl backends' formulation (a `gather` with the indices broadcast over the channels).
+#[cfg(feature = "wgpu")]
+#[test]
+fn gather_neighbours_over_lavapipe() {
+    gather_neighbours_indexes_and_scatter_adds(Device::wgpu(burn::tensor::DeviceKind::Cpu));
+}
+
 #[test]
 fn factored_edge_embedding_equals_the_linear_layer_on_explicit_edges() {
     // values and gradients (for the input and the weight) under a random linear functional
