@@ -149,14 +149,16 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
         --json "$OUT/alloc_bench.json" 2>&1 | tee "$OUT/alloc_bench.txt"
       cubecl_toml ;;
     ncu)
-      # Every kernel's own GPU time (Nsight Compute, one metric, kernels serialised, no cache
-      # flush or clock lock) over bench's passes, one warm-up and NCU_STEPS timed steps each; the
-      # launches in order come back as ncu.csv.xz (tools/device/ncu_summary.py splits them by pass).
+      # Every kernel's own GPU time (Nsight Compute, one metric, kernels one at a time, no cache
+      # flush or clock lock) over bench's warm-up step and one timed step: the launches in order
+      # come back as ncu.csv.xz, the timed training step's kernels by kind in ncu.txt.
       ncu=$(command -v ncu || ls /usr/local/cuda*/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
-      timeout ${NCU_LIMIT:-400} "$ncu" --metrics gpu__time_duration.sum --launch-count ${NCU_LAUNCHES:-12000} --cache-control none \
-        --clock-control none --csv --page raw --log-file /tmp/ncu.csv $BIN bench --device cuda \
-        --batch 32 --n 2000 --steps ${NCU_STEPS:-1} --warmup 1 2>&1 | grep -v "^bench: \(infer\|prune\)" | tail -20 | tee "$OUT/ncu.txt"
-      xz -T0 -6 -c /tmp/ncu.csv > "$OUT/ncu.csv.xz"; ls -la /tmp/ncu.csv | tee -a "$OUT/ncu.txt" ;;
+      timeout ${NCU_LIMIT:-400} "$ncu" --metrics gpu__time_duration.sum --launch-count ${NCU_LAUNCHES:-12000} \
+        --cache-control none --clock-control none --csv --page raw --log-file /tmp/ncu.csv \
+        $BIN bench --device cuda --batch 32 --n 2000 --steps 1 --warmup 1 2>&1 |
+        grep -v "^bench: \(infer\|prune\)" | tail -20 | tee "$OUT/ncu.txt"
+      python3 tools/device/ncu_summary.py /tmp/ncu.csv 2>&1 | tee -a "$OUT/ncu.txt"
+      xz -T0 -6 -c /tmp/ncu.csv > "$OUT/ncu.csv.xz" ;;
     torch)
       # CLNet's own files for the mode clnet (never committed): carried in .device/peers/clnet.
       export CLNET_PEER_DIR="${CLNET_PEER_DIR:-$PWD/.device/peers/clnet}"

@@ -58,8 +58,8 @@ fn top_k_by_selection(scores: Tensor<3>, k: usize) -> Tensor<3, Int> {
 /// channels: autodiff's backward of a `select` is a `select_assign`, which burn-cubecl 0.22 runs
 /// with one thread per channel, each looping over all `B N k` rows (two launches of 109 ms in a
 /// 491 ms training step on an H100 at B=32, N=2000), while that of `gather` is a `scatter`, one
-/// atomic add per element. The flex backend keeps the `select` of the flattened rows, 5-9 % faster
-/// there on the whole training step.
+/// atomic add per element. The flex backend keeps the `select` of the flattened rows: with the
+/// gather its training step was about 6 % slower.
 pub fn gather_neighbours(x: Tensor<3>, idx: Tensor<3, Int>) -> Tensor<4> {
     let [b, n, c] = x.dims();
     let k = idx.dims()[2];
