@@ -118,7 +118,8 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
       timeout ${BASE_LIMIT:-120} $BASE bench --device cuda --batch 32 --n 2000 --steps 10 --warmup 3 \
         --json "$OUT/base_bench.json" 2>&1 | tee "$OUT/base_bench.txt" ;;
     profile)
-      # Every kernel timed (cubecl's profiler syncs after each), summed by name over the steps.
+      # The kernels cubecl's profiler times (a sync after each), summed by name over the steps. Its
+      # log misses most launches (the matrix products, the plain reductions): the stage ncu times all.
       cubecl_toml "$(printf '[profiling.logger]\nlevel = "basic"\nfile = "%s"\n' /tmp/profile.log)"
       timeout ${PROFILE_LIMIT:-200} $BIN bench --device cuda --batch 32 --n 2000 \
         --steps ${PROFILE_STEPS:-2} --warmup 1 >/dev/null 2>&1
