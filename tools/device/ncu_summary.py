@@ -39,9 +39,13 @@ def step_period(names, shortest=500):
     return best, start
 
 
+def base_name(name):
+    """A kernel's name without its argument list."""
+    return re.sub(r"\(.*", "", name)
+
+
 def kind(name):
-    base = re.sub(r"\(.*", "", name)
-    return next((k for k in KINDS if base.startswith(k)), "other")
+    return next((k for k in KINDS if base_name(name).startswith(k)), "other")
 
 
 def main():
@@ -56,8 +60,9 @@ def main():
           f"(kernels one at a time; the warm-up step before it: {sum(r[1] for r in rows[start:start + period]) / 1e6:.1f} ms)\n")
     by_kind = collections.defaultdict(lambda: [0, 0.0])
     for r in step:
-        by_kind[kind(r[0])][0] += 1
-        by_kind[kind(r[0])][1] += r[1] / 1e6
+        k = by_kind[kind(r[0])]
+        k[0] += 1
+        k[1] += r[1] / 1e6
     print("| kind | launches | ms | share |\n|---|---|---|---|")
     for k, (count, ms) in sorted(by_kind.items(), key=lambda kv: -kv[1][1]):
         print(f"| {k} | {count} | {ms:.1f} | {100 * ms / total:.1f} % |")
@@ -65,7 +70,7 @@ def main():
     print(f"\n{short} launches under 10 us: {sum(r[1] for r in step if r[1] < 1e4) / 1e6:.1f} ms")
     by_kernel = collections.defaultdict(lambda: [0, 0.0, set()])
     for r in step:
-        k = by_kernel[re.sub(r"\(.*", "", r[0])]
+        k = by_kernel[base_name(r[0])]
         k[0] += 1
         k[1] += r[1] / 1e6
         k[2].add(r[2])
