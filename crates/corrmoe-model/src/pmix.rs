@@ -7,6 +7,8 @@ use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_distr::{Beta, Distribution};
 
+use crate::rows;
+
 /// PMix sites per stage: after the stem, at the end of the implicit and the explicit branch.
 pub const SITES_PER_STAGE: usize = 3;
 /// Both stages.
@@ -83,7 +85,7 @@ pub fn mix(x: Tensor<3>, draw: Option<&PmixDraw>, eps: f64) -> Tensor<3> {
     }
     let [b, n, _] = x.dims();
     let device = x.device();
-    let (var, mu) = x.clone().detach().var_mean_bias(1); // [B,1,C]
+    let (var, mu) = statistics(x.clone().detach());
     let sigma = (var * (n as f64 / (n.max(2) - 1) as f64) + eps).sqrt();
     let lambda = Tensor::<1>::from_data(TensorData::new(draw.lambda.clone(), [b]), &device)
         .reshape([b, 1, 1]);
@@ -94,4 +96,16 @@ pub fn mix(x: Tensor<3>, draw: Option<&PmixDraw>, eps: f64) -> Tensor<3> {
     };
     let normed = (x - mu.clone()) / sigma.clone();
     normed * mixed(sigma) + mixed(mu)
+}
+
+/// The biased variance and the mean over the points of `x: [B, N, C]`, `[B, 1, C]` each, summed
+/// in [`rows::groups`] of points.
+fn statistics(x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
+    let [b, n, c] = x.dims();
+    let g = rows::groups(n, &x.device());
+    let x = x.reshape([b, g, n / g, c]);
+    let mu = rows::mean_rows(x.clone()); // [B,1,1,C]
+    let centred = x - mu.clone();
+    let var = rows::mean_rows(centred.square());
+    (var.reshape([b, 1, c]), mu.reshape([b, 1, c]))
 }

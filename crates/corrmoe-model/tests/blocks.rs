@@ -6,7 +6,7 @@ use burn::prelude::*;
 use common::*;
 use corrmoe_config::Gate;
 use corrmoe_model::affine::{in_groups, linear};
-use corrmoe_model::flow_attention::{FlowAttention, attend, attend_in_ops};
+use corrmoe_model::flow_attention::{FlowAttention, attend, attend_in_groups};
 use corrmoe_model::gelu::gelu;
 use corrmoe_model::knn::{gather_neighbours, knn_indices};
 use corrmoe_model::mdab::Mdab;
@@ -417,7 +417,26 @@ fn pmix_is_identity_without_a_draw_or_in_evaluation_and_mixes_statistics_in_trai
         "identity outside training"
     );
 
-    let train = Device::flex().autodiff();
+    pmix_mixes_statistics_in_training(&Device::flex());
+}
+
+/// The cubecl backends' path (the statistics summed in groups of points).
+#[cfg(feature = "wgpu")]
+#[test]
+fn pmix_over_lavapipe_mixes_statistics_in_training() {
+    pmix_mixes_statistics_in_training(&Device::wgpu(burn::tensor::DeviceKind::Cpu));
+}
+
+/// Each sample's mean and standard deviation after [`mix`] on `device` in training: the draw's
+/// mixture of its own and its partner's.
+fn pmix_mixes_statistics_in_training(device: &Device) {
+    let (b, n, c) = (3, 50, 4);
+    let x = random(9, b * n * c);
+    let draw = PmixDraw {
+        lambda: vec![0.2, 0.9, 0.5],
+        perm: vec![2, 0, 1],
+    };
+    let train = device.clone().autodiff();
     let y = values(mix(tensor3(&x, [b, n, c], &train), Some(&draw), 1e-6));
     let stats = |v: &[f32], s: usize, ch: usize| {
         let col: Vec<f64> = (0..n).map(|i| v[(s * n + i) * c + ch] as f64).collect();
@@ -937,35 +956,63 @@ fn linear_is_the_product_with_its_gradients() {
     }
 }
 
+/// Values and gradients of q, k and v of the attention `core` on `device` (autodiff), at
+/// `[b, n, d]` with `heads` heads and inputs scaled by `scale`.
+fn attention_and_gradients(
+    device: &Device,
+    (b, n, d, heads, scale): (usize, usize, usize, usize, f32),
+    core: &dyn Fn(Tensor<3>, Tensor<3>, Tensor<3>, usize) -> Tensor<3>,
+) -> [Vec<f32>; 4] {
+    let device = device.clone().autodiff();
+    let input = |seed| {
+        let v: Vec<f32> = random(seed, b * n * d).iter().map(|x| x * scale).collect();
+        tensor3(&v, [b, n, d], &device).require_grad()
+    };
+    let (q, k, v) = (input(11), input(12), input(13));
+    let dy = tensor3(&random(14, b * n * d), [b, n, d], &device);
+    let y = core(q.clone(), k.clone(), v.clone(), heads);
+    let grads = (y.clone() * dy).sum().backward();
+    let grad = |t: &Tensor<3>| values(t.grad(&grads).unwrap());
+    [values(y), grad(&q), grad(&k), grad(&v)]
+}
+
+/// `got` within 2e-5 of the largest magnitude of `want`, for y and the three gradients.
+fn assert_attention_close(case: &str, got: &[Vec<f32>; 4], want: &[Vec<f32>; 4]) {
+    for (what, (got, want)) in ["y", "dq", "dk", "dv"].iter().zip(got.iter().zip(want)) {
+        let peak = want.iter().fold(0f32, |m, x| m.max(x.abs()));
+        let tol = 2e-5 * peak.max(1e-6);
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= tol, "{what} {case}: {g} vs {w}");
+        }
+    }
+}
+
 #[test]
 fn flow_attention_kernel_matches_its_operations() {
-    // the CPU kernel against the same formulas in burn's operations, values and the gradients
-    // of q, k and v; scales 1 and 3 put cons_src on both sides of the clamp at ±1
-    for (b, n, d, heads, scale) in [(2, 37, 12, 3, 1.0), (1, 300, 64, 4, 3.0)] {
-        let device = Device::flex().autodiff();
-        let input = |seed| {
-            let v: Vec<f32> = random(seed, b * n * d).iter().map(|x| x * scale).collect();
-            tensor3(&v, [b, n, d], &device).require_grad()
-        };
-        let (q, k, v) = (input(11), input(12), input(13));
-        let dy = tensor3(&random(14, b * n * d), [b, n, d], &device);
-        let run = |core: fn(Tensor<3>, Tensor<3>, Tensor<3>, usize, f64) -> Tensor<3>| {
-            let y = core(q.clone(), k.clone(), v.clone(), heads, 1e-6);
-            let grads = (y.clone() * dy.clone()).sum().backward();
-            let grad = |t: &Tensor<3>| values(t.grad(&grads).unwrap());
-            [values(y), grad(&q), grad(&k), grad(&v)]
-        };
-        let kernel = run(attend);
-        let ops = run(attend_in_ops);
-        for (what, (got, want)) in ["y", "dq", "dk", "dv"].iter().zip(kernel.iter().zip(&ops)) {
-            let peak = want.iter().fold(0f32, |m, x| m.max(x.abs()));
-            let tol = 2e-5 * peak.max(1e-6);
-            for (g, w) in got.iter().zip(want) {
-                assert!(
-                    (g - w).abs() <= tol,
-                    "{what} [{b}, {n}, {d}] x{scale}: {g} vs {w}"
-                );
-            }
-        }
+    // the CPU kernel against the same formulas in burn's operations, the tokens' sums in one
+    // group and in several; scales 1 and 3 put cons_src on both sides of the clamp at ±1
+    let cpu = Device::flex();
+    for (case, groups) in [((2, 37, 12, 3, 1.0), 1), ((1, 300, 64, 4, 3.0), 12)] {
+        let kernel = attention_and_gradients(&cpu, case, &|q, k, v, h| attend(q, k, v, h, 1e-6));
+        let ops = attention_and_gradients(&cpu, case, &|q, k, v, h| {
+            attend_in_groups(q, k, v, h, 1e-6, groups)
+        });
+        assert_attention_close(&format!("{case:?} in {groups} groups"), &kernel, &ops);
+    }
+}
+
+/// The cubecl backends' path (the tokens' sums in groups) against the CPU kernel.
+#[cfg(feature = "wgpu")]
+#[test]
+fn flow_attention_over_lavapipe_matches_the_cpu_kernel() {
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu);
+    for case in [(2, 37, 12, 3, 1.0), (2, 300, 64, 4, 3.0)] {
+        let core = |q, k, v, h| attend(q, k, v, h, 1e-6);
+        let want = attention_and_gradients(&Device::flex(), case, &core);
+        assert_attention_close(
+            &format!("{case:?}"),
+            &attention_and_gradients(&gpu, case, &core),
+            &want,
+        );
     }
 }
