@@ -193,13 +193,14 @@ struct Standard<B: Backend> {
     saved: StandardSaved<B>,
 }
 
-/// `x̂`, `σ⁻¹` and `γ` (per channel, as [`Over::per_channel`]).
+/// `x̂`, the variance (`σ⁻¹` is recomputed from it, as [`InstanceBatchSaved`] says why) and `γ`.
 #[derive(Debug, Clone)]
 struct StandardSaved<B: Backend> {
     over: Over,
     normed: FloatTensor<B>,
-    inv_std: FloatTensor<B>,
+    var: FloatTensor<B>,
     gamma: FloatTensor<B>,
+    eps: f64,
 }
 
 impl<B: Backend> Standard<B> {
@@ -241,22 +242,24 @@ impl<B: Backend> Standard<B> {
         let mean = over.mean::<B>(x.clone());
         let centred = B::float_sub(x, mean.clone());
         let var = over.mean::<B>(B::float_mul(centred.clone(), centred.clone()));
-        let inv_std = inverse_sqrt::<B>(var.clone(), eps);
-        let normed = B::float_mul(centred, inv_std.clone());
-        let gamma = B::float_reshape(gamma, over.per_channel(c));
+        let normed = B::float_mul(centred, inverse_sqrt::<B>(var.clone(), eps));
         let y = B::float_add(
-            B::float_mul(normed.clone(), gamma.clone()),
+            B::float_mul(
+                normed.clone(),
+                B::float_reshape(gamma.clone(), over.per_channel(c)),
+            ),
             B::float_reshape(beta, over.per_channel(c)),
         );
         Self {
             y,
             mean,
-            var,
+            var: var.clone(),
             saved: StandardSaved {
                 over,
                 normed,
-                inv_std,
+                var,
                 gamma,
+                eps,
             },
         }
     }
@@ -270,18 +273,20 @@ impl<B: Backend> Gradient<B> for StandardSaved<B> {
         let shared = (shape.num_elements() / c) as f64;
         let d_gamma = over.sum_shared::<B>(B::float_mul(dy.clone(), self.normed.clone()));
         let d_beta = over.sum_shared::<B>(dy.clone());
+        let gamma = B::float_reshape(self.gamma, over.per_channel(c));
+        let inv_std = inverse_sqrt::<B>(self.var, self.eps);
         let (g_out, m1, m2, scale) = match over {
             Over::Rows | Over::Axis1 => {
-                let scale = B::float_mul(self.gamma, self.inv_std);
+                let scale = B::float_mul(gamma, inv_std);
                 let m1 = B::float_div_scalar(d_beta.clone(), shared.into());
                 let m2 = B::float_div_scalar(d_gamma.clone(), shared.into());
                 (dy, m1, m2, scale)
             }
             Over::Channels => {
-                let g_out = B::float_mul(dy, self.gamma);
+                let g_out = B::float_mul(dy, gamma);
                 let m1 = B::float_mean_dim(g_out.clone(), 2);
                 let m2 = B::float_mean_dim(B::float_mul(g_out.clone(), self.normed.clone()), 2);
-                (g_out, m1, m2, self.inv_std)
+                (g_out, m1, m2, inv_std)
             }
         };
         let inner = B::float_sub(B::float_sub(g_out, m1), B::float_mul(self.normed, m2));
@@ -301,15 +306,23 @@ struct InstanceBatch<B: Backend> {
     saved: InstanceBatchSaved<B>,
 }
 
-/// The instance norm `z [B, G, M, C]`, its `s` and `1 - r` (`[B, 1, 1, C]`), the batch norm's
-/// `σ⁻¹` and `γ` (`[1, 1, 1, C]`).
+/// The instance norm `z [B, G, M, C]`, the instance variances `v` (`[B, 1, 1, C]`), the batch
+/// variance (`[1, 1, 1, C]`) and `γ`.
+///
+/// What is kept comes out of a reduction (or is a parameter): `s`, `σ⁻¹` and the other
+/// per-sample and per-channel factors are recomputed from it inside each element-wise pass. A
+/// small tensor kept from a pass over the rows is written there from every thread to the same
+/// few addresses (burn-cubecl-fusion 0.22 fuses its operations into the pass and writes a fused
+/// block's outputs at every element of the block), as are a pass's small outputs: a parameter's
+/// gradient comes out of a reduction too.
 #[derive(Debug, Clone)]
 struct InstanceBatchSaved<B: Backend> {
     z: FloatTensor<B>,
-    s: FloatTensor<B>,
-    one_minus_r: FloatTensor<B>,
-    sigma_inv: FloatTensor<B>,
+    v: FloatTensor<B>,
+    batch_var: FloatTensor<B>,
     gamma: FloatTensor<B>,
+    eps: f64,
+    bn_eps: f64,
 }
 
 impl<B: Backend> InstanceBatch<B> {
@@ -325,28 +338,32 @@ impl<B: Backend> InstanceBatch<B> {
         let mean = mean_rows::<B>(x.clone());
         let centred = B::float_sub(x, mean);
         let v = mean_rows::<B>(B::float_mul(centred.clone(), centred.clone()));
-        let s = inverse_sqrt::<B>(v, eps);
-        let z = B::float_mul(centred, s.clone());
-        // 1 - r = 1 - v / (v + eps) = eps s²
-        let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), eps.into());
-        let r = B::float_add_scalar(B::float_neg(one_minus_r.clone()), 1.0.into());
-        let batch_var = B::float_mean_dim(r, 0); // [1,1,1,C]
-        let sigma_inv = inverse_sqrt::<B>(batch_var.clone(), bn_eps);
-        let gamma = B::float_reshape(gamma, per_channel.clone());
-        let gain = B::float_mul(gamma.clone(), sigma_inv.clone());
+        // r = v / (v + eps) = 1 - eps s²
+        let r = |v: FloatTensor<B>| {
+            let s = inverse_sqrt::<B>(v, eps);
+            let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s), eps.into());
+            B::float_add_scalar(B::float_neg(one_minus_r), 1.0.into())
+        };
+        let batch_var = B::float_mean_dim(r(v.clone()), 0); // [1,1,1,C]
+        let z = B::float_mul(centred, inverse_sqrt::<B>(v.clone(), eps));
+        let gain = B::float_mul(
+            B::float_reshape(gamma.clone(), per_channel.clone()),
+            inverse_sqrt::<B>(batch_var.clone(), bn_eps),
+        );
         let y = B::float_add(
             B::float_mul(z.clone(), gain),
             B::float_reshape(beta, per_channel),
         );
         Self {
             y,
-            batch_var: B::float_reshape(batch_var, Shape::new([c])),
+            batch_var: B::float_reshape(batch_var.clone(), Shape::new([c])),
             saved: InstanceBatchSaved {
                 z,
-                s,
-                one_minus_r,
-                sigma_inv,
+                v,
+                batch_var,
                 gamma,
+                eps,
+                bn_eps,
             },
         }
     }
@@ -356,19 +373,23 @@ impl<B: Backend> Gradient<B> for InstanceBatchSaved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
         let [b, g, m, c] = dims::<B, 4>(&dy);
         let entries = (g * m) as f64;
-        let m1 = mean_rows::<B>(dy.clone());
-        let m2 = mean_rows::<B>(B::float_mul(dy.clone(), self.z.clone()));
-        let sum_m2 = B::float_sum_dim(m2.clone(), 0);
-        let d_beta = B::float_mul_scalar(B::float_sum_dim(m1.clone(), 0), entries.into());
-        let d_gamma = B::float_mul(
-            B::float_mul_scalar(sum_m2.clone(), entries.into()),
-            self.sigma_inv.clone(),
+        let s1 = sum_rows::<B>(dy.clone()); // entries m₁, [B,1,1,C]
+        let s2 = sum_rows::<B>(B::float_mul(dy.clone(), self.z.clone())); // entries m₂
+        let sigma_inv = inverse_sqrt::<B>(self.batch_var, self.bn_eps);
+        let d_beta = B::float_sum_dim(s1.clone(), 0);
+        let d_gamma = B::float_sum_dim(B::float_mul(s2.clone(), sigma_inv.clone()), 0);
+        // k = σ⁻² mean_b m₂ = σ⁻¹ dγ / (B entries)
+        let k = B::float_mul_scalar(
+            B::float_mul(d_gamma.clone(), sigma_inv.clone()),
+            (1.0 / (b as f64 * entries)).into(),
         );
-        let sigma_inv2 = B::float_mul(self.sigma_inv.clone(), self.sigma_inv.clone());
-        let k = B::float_mul_scalar(B::float_mul(sum_m2, sigma_inv2), (1.0 / b as f64).into());
-        let q = B::float_add(m2, B::float_mul(k, self.one_minus_r));
-        let scale = B::float_mul(self.s, B::float_mul(self.gamma, self.sigma_inv));
-        let inner = B::float_sub(B::float_sub(dy, m1), B::float_mul(self.z, q));
+        let s = inverse_sqrt::<B>(self.v, self.eps);
+        let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), self.eps.into());
+        let mean = |t| B::float_div_scalar(t, entries.into());
+        let q = B::float_add(mean(s2), B::float_mul(k, one_minus_r));
+        let gamma = B::float_reshape(self.gamma, Shape::new([1, 1, 1, c]));
+        let scale = B::float_mul(s, B::float_mul(gamma, sigma_inv));
+        let inner = B::float_sub(B::float_sub(dy, mean(s1)), B::float_mul(self.z, q));
         let per_channel = Shape::new([c]);
         [
             B::float_mul(inner, scale),
@@ -470,6 +491,12 @@ fn constant<B: Backend, C: CheckpointStrategy>(t: FloatTensor<B>) -> FloatTensor
 fn mean_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
     let d = x.shape().num_dims();
     B::float_mean_dim(B::float_mean_dim(x, d - 2), d - 3)
+}
+
+/// The sum of `x: [.., G, M, C]` over its `G M` rows, in two levels: `[.., 1, 1, C]`.
+fn sum_rows<B: Backend>(x: FloatTensor<B>) -> FloatTensor<B> {
+    let d = x.shape().num_dims();
+    B::float_sum_dim(B::float_sum_dim(x, d - 2), d - 3)
 }
 
 /// `1 / sqrt(v + eps)`.
