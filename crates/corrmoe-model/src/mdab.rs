@@ -10,6 +10,7 @@ use crate::affine::{self, apply};
 use crate::gelu::gelu;
 use crate::knn::gather_neighbours;
 use crate::layers::{BatchNorm, PointCn, linear};
+use crate::rows;
 
 /// `Linear -> BN -> GELU -> Linear -> BN`: the gate MLP of the three attentions.
 #[derive(Module, Debug)]
@@ -100,12 +101,15 @@ impl Mdab {
         let s = (g.clone().mean_dim(3) + g.clone().max_dim(3)).reshape([b, n, k]);
         let a: Tensor<4> = self.spatial.gate(s).reshape([b, n, k, 1]);
         let g = g.clone() * a + g;
-        // neighbour attention: squeeze the points
+        // neighbour attention: squeeze the points, in groups of them (`crate::rows`), so that
+        // the squeeze and the gate's gradient both sum over the points in two levels
         let p = pcn(&self.pcn1, g.clone());
-        let a = self
-            .neighbour
-            .gate(p.clone().mean_dim(1) + p.clone().max_dim(1));
-        let g = p * a + g;
+        let groups = rows::groups(n, &g.device());
+        let p = p.reshape([b, groups, n / groups, k, c]);
+        let squeezed = p.clone().mean_dim(2).mean_dim(1) + p.clone().max_dim(2).max_dim(1);
+        let a = self.neighbour.gate(squeezed.reshape([b, 1, k, c]));
+        let a = a.reshape([b, 1, 1, k, c]).expand([b, groups, 1, k, c]);
+        let g = (p * a).reshape([b, n, k, c]) + g;
         // channel attention: squeeze the neighbours
         let p = pcn(&self.pcn2, g.clone());
         let a = self
