@@ -11,8 +11,10 @@
 //! Seen as `[G, M, C]`, the same rows are reduced over `M` first (`G C` threads) and then over `G`;
 //! a per-channel vector enters the element-wise operations already spread to `[G, 1, C]`
 //! ([`per_group`]), so that each backward reduction runs over one of the two axes. The products
-//! become `G` batched products whose weight gradients are summed over `G`. The flex backend keeps
-//! one group: its reductions and its own linear kernel handle long rows well.
+//! become `G` batched products whose weight gradients are summed over `G`. A sample's sums over
+//! its `N` points (flow attention's, PMix's and Mdab's) are split the same way, `[B, G, N/G, ..]`.
+//! The flex backend keeps one group: its reductions and its own linear kernel handle long rows
+//! well.
 
 use burn::prelude::*;
 
