@@ -193,7 +193,7 @@ struct Standard<B: Backend> {
     saved: StandardSaved<B>,
 }
 
-/// `x̂`, the variance (`σ⁻¹` is recomputed from it, as [`InstanceBatchSaved`] says why) and `γ`.
+/// `x̂`, the variance (`σ⁻¹` is recomputed from it: [`InstanceBatchSaved`] says why) and `γ`.
 #[derive(Debug, Clone)]
 struct StandardSaved<B: Backend> {
     over: Over,
@@ -338,14 +338,16 @@ impl<B: Backend> InstanceBatch<B> {
         let mean = mean_rows::<B>(x.clone());
         let centred = B::float_sub(x, mean);
         let v = mean_rows::<B>(B::float_mul(centred.clone(), centred.clone()));
+        // s = 1 / sqrt(v + eps), computed apart in each pass that reads it (InstanceBatchSaved)
+        let s = || inverse_sqrt::<B>(v.clone(), eps);
         // r = v / (v + eps) = 1 - eps s²
-        let r = |v: FloatTensor<B>| {
-            let s = inverse_sqrt::<B>(v, eps);
-            let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s), eps.into());
-            B::float_add_scalar(B::float_neg(one_minus_r), 1.0.into())
+        let one_minus_r = {
+            let s = s();
+            B::float_mul_scalar(B::float_mul(s.clone(), s), eps.into())
         };
-        let batch_var = B::float_mean_dim(r(v.clone()), 0); // [1,1,1,C]
-        let z = B::float_mul(centred, inverse_sqrt::<B>(v.clone(), eps));
+        let r = B::float_add_scalar(B::float_neg(one_minus_r), 1.0.into());
+        let batch_var = B::float_mean_dim(r, 0); // [1,1,1,C]
+        let z = B::float_mul(centred, s());
         let gain = B::float_mul(
             B::float_reshape(gamma.clone(), per_channel.clone()),
             inverse_sqrt::<B>(batch_var.clone(), bn_eps),
