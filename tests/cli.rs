@@ -642,3 +642,44 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
         "{rows:?}"
     );
 }
+
+/// `bench --products` over lavapipe: one row per routine and product, cubek's default timed on
+/// each of the network's six largest products (lavapipe has no tensor cores: the others decline).
+#[cfg(feature = "wgpu")]
+#[test]
+fn bench_products_times_cubeks_routines_on_the_networks_products() {
+    let tmp = lavapipe_dir();
+    let args = [
+        "bench",
+        "--device",
+        "wgpu",
+        "--products",
+        "--batch",
+        "1",
+        "--n",
+        "64",
+        "--steps",
+        "1",
+    ];
+    let mut cmd = command(&args, tmp.path());
+    cmd.env("CUBECL_WGPU_DEFAULT_DEVICE", "Cpu");
+    let text = ok(&run(&mut cmd));
+    let timed: Vec<&str> = text
+        .lines()
+        .filter(|l| l.contains("| default (cubek's Auto) |"))
+        .collect();
+    assert_eq!(timed.len(), 6, "{text}");
+    for row in timed {
+        let ms: f64 = row
+            .split(" | ")
+            .nth(4)
+            .and_then(|c| c.parse().ok())
+            .unwrap_or_else(|| panic!("no time in {row}"));
+        assert!(ms > 0.0, "{row}");
+    }
+    // the edge layer's weight gradient is a batched product over the rows' groups
+    assert!(
+        text.contains("| edge layer's weight gradient | [24, 128, 24] | [24, 24, 128] |"),
+        "{text}"
+    );
+}

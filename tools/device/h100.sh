@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What the GPU measurements in the notes ran, on the device machine (CUDA + PyTorch, no Rust).
-# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile blocks phases waits alloc ncu torch train pretrain real nccl nccl-test
+# Usage: tools/device/h100.sh STAGE...   with STAGE in: check prune smoke opt warm tuned sparse base profile blocks products phases waits alloc ncu torch train pretrain real nccl nccl-test
 # Expects the release binary, xz-compressed, at .device/bin/corrmoe-launch.xz (optionally an
 # earlier build to compare with at .device/bin/base.xz, and the build with autotuning for the
 # stage `tuned` at .device/bin/autotune.xz) and a copy of ../shared/tools/torch-ref at
@@ -130,6 +130,11 @@ print(f"cuda mask equal to cpu on {same} of {total} correspondences ({100 * same
       # server's time in blocks against its time taking in the operations.
       timeout ${BLOCKS_LIMIT:-100} $BIN bench --device cuda --batch 32 --n 2000 --steps 3 --warmup 3 \
         --blocks ${BLOCKS_TOP:-40} 2>&1 | grep -v "^bench: \(infer\|prune\)" | tee "$OUT/blocks.txt" ;;
+    products)
+      # cubek's matrix-product routines (burn-cubecl's autotune candidates on tensor cores, and the
+      # default) on the network's largest products at B=32, N=2000: bench --products.
+      timeout ${PRODUCTS_LIMIT:-300} $BIN bench --device cuda --batch 32 --n 2000 --products \
+        --steps ${PRODUCTS_REPS:-10} 2>&1 | tee "$OUT/products.txt" ;;
     phases)
       timeout 100 $BIN bench --device cuda --batch 32 --n 2000 --steps 5 --warmup 2 --phases \
         2>&1 | grep -E "^\|" | tee "$OUT/phases.txt" ;;

@@ -22,6 +22,8 @@ use rand::SeedableRng;
 use crate::flags::{positive, unit};
 
 mod host;
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
+mod products;
 
 use host::{HostCost, HostMeter};
 
@@ -56,6 +58,10 @@ pub struct BenchArgs {
     /// that took fusion's server the most time in the timed training steps.
     #[arg(long, default_value_t = 0)]
     pub blocks: usize,
+    /// On the GPU backends, time cubek's matrix-product routines on the network's largest
+    /// products instead (`--steps` launches each), one row per routine and product.
+    #[arg(long)]
+    pub products: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -336,6 +342,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     #[cfg(not(any(feature = "wgpu", feature = "cuda")))]
     let log: Option<KernelLog> = None;
     let plain = device(&spec)?;
+    if args.products {
+        #[cfg(any(feature = "wgpu", feature = "cuda"))]
+        if spec != DeviceSpec::Cpu {
+            return products::run(&plain, args.batch, args.n, &exp.model, args.steps);
+        }
+        anyhow::bail!("bench --products times cubek's routines: it needs --device cuda or wgpu");
+    }
     plain.seed(exp.train.seed);
     let dev = plain.clone().autodiff();
     let b = args.batch;
