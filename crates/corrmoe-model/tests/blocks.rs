@@ -1016,3 +1016,44 @@ fn flow_attention_over_lavapipe_matches_the_cpu_kernel() {
         );
     }
 }
+
+/// The cubecl backends' linear map (`kernels::product` in groups: cubek's default routine over
+/// lavapipe, where the tensor-core one declines) against the CPU kernel: values and the
+/// gradients of a strided input, the weight and the bias.
+#[cfg(feature = "wgpu")]
+#[test]
+fn linear_over_lavapipe_matches_the_cpu_kernel() {
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu).autodiff();
+    for (b, n, cin, cout, g) in [(2, 50, 37, 23, 4), (2, 300, 64, 128, 8)] {
+        let (xs, ws) = (random(21, b * cin * n), random(22, cin * cout));
+        let (bs, dy) = (random(23, cout), random(24, b * n * cout));
+        let run = |device: &Device, groups: Option<usize>| {
+            let x = tensor3(&xs, [b, cin, n], device).require_grad();
+            let w = tensor2(&ws, [cin, cout], device).require_grad();
+            let bias = Tensor::<1>::from_floats(bs.as_slice(), device).require_grad();
+            let xt = x.clone().swap_dims(1, 2); // [b, n, cin], strided
+            let y = match groups {
+                Some(g) => in_groups(xt, w.clone(), Some(bias.clone()), g),
+                None => linear(xt, w.clone(), Some(bias.clone())),
+            };
+            let grads = (y.clone() * tensor3(&dy, [b, n, cout], device))
+                .sum()
+                .backward();
+            [
+                values(y),
+                values(x.grad(&grads).unwrap()),
+                values(w.grad(&grads).unwrap()),
+                values(bias.grad(&grads).unwrap()),
+            ]
+        };
+        let (got, want) = (run(&gpu, Some(g)), run(&Device::flex().autodiff(), None));
+        for (what, (got, want)) in ["y", "dx", "dW", "db"].iter().zip(got.iter().zip(&want)) {
+            assert_close(
+                &format!("{what} [{b}, {n}, {cin}] -> {cout}"),
+                got,
+                want,
+                1e-4,
+            );
+        }
+    }
+}

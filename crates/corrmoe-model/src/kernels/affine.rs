@@ -5,7 +5,7 @@
 //! on fresh pages. For the edge layers (`[B N k, 128]`, 9 MB at B = 2, N = 1000) that made one
 //! product 13-16 ms where the `gemm` call itself takes 4-6 ms. On flex f32 tensors [`linear`] calls
 //! the `gemm` crate (the one burn-flex uses) into a `Vec<f32>` of its own, forward and backward;
-//! the cubecl backends keep burn's operations, with the rows in groups (`crate::rows`).
+//! the cubecl backends run [`crate::kernels::product`], with the rows in groups (`crate::rows`).
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
@@ -17,6 +17,7 @@ use burn::nn::Linear;
 use burn::tensor::{DType, Device, Shape, Tensor, TensorData};
 use rayon::prelude::*;
 
+use crate::kernels::product;
 use crate::rows;
 
 /// `layer.forward(x)`, through [`linear`].
@@ -58,9 +59,7 @@ pub fn in_groups<const D: usize>(
     let mut dims = x.dims();
     let [cin, cout] = weight.dims();
     let rows = x.shape().num_elements() / cin;
-    let y = x
-        .reshape([g, rows / g, cin])
-        .matmul(weight.unsqueeze::<3>());
+    let y = product::product(x.reshape([g, rows / g, cin]), weight.unsqueeze::<3>());
     let y = match bias {
         Some(b) => y + rows::per_group(b.reshape([1, 1, cout]), g),
         None => y,
