@@ -13,8 +13,7 @@ use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl::client::Client;
 use burn_cubecl::tensor::CubeTensor;
 use corrmoe_config::ModelConfig;
-use corrmoe_model::rows;
-use cubek::matmul::definition::{MatmulElems, MatmulGlobalElems};
+use corrmoe_model::{kernels::product, rows};
 use cubek::matmul::multi_level::Strategy as Routine;
 use cubek::matmul::multi_level::components::tile::TileMatmulKind::{Cmma, Mma};
 use cubek::matmul::multi_level::routines::batch::{
@@ -23,7 +22,6 @@ use cubek::matmul::multi_level::routines::batch::{
 };
 use cubek::matmul::routine::BlueprintStrategy::Inferred;
 use cubek::matmul::strategy::Strategy;
-use cubek::std::InputBinding;
 
 /// The network's largest products at `b` samples of `n` correspondences: what they are, the
 /// left operand `[batch, m, k]`, the right `[batch or 1, k, n]`, as burn-cubecl launches them.
@@ -148,7 +146,6 @@ pub fn run(
     model: &ModelConfig,
     reps: usize,
 ) -> anyhow::Result<()> {
-    let f32_type = <f32 as burn_cubecl::cubecl::prelude::Scalar>::elem_type_native();
     let routines = routines();
     println!("| product | lhs | rhs | routine | ms | TFLOP/s |");
     println!("|---|---|---|---|---|---|");
@@ -163,21 +160,7 @@ pub fn run(
         let client = out.client.clone();
         let flops = 2.0 * (batch * m * k * n) as f64;
         for (name, routine) in &routines {
-            let launch = || {
-                let mut dtypes = MatmulElems::from_globals(&MatmulGlobalElems {
-                    lhs: f32_type,
-                    rhs: f32_type,
-                    out: f32_type,
-                });
-                cubek::matmul::launch::launch_ref(
-                    routine,
-                    &client,
-                    InputBinding::new(lhs.clone().binding(), f32_type),
-                    InputBinding::new(rhs.clone().binding(), f32_type),
-                    out.clone().binding(),
-                    &mut dtypes,
-                )
-            };
+            let launch = || product::launch(routine, &lhs, &rhs, &out);
             let row = |result: String| {
                 println!("| {what} | {lhs_shape:?} | {rhs_shape:?} | {name} | {result} |");
             };

@@ -55,6 +55,8 @@ impl ProductOps for Flex {}
 
 #[cfg(feature = "cube")]
 mod cube;
+#[cfg(feature = "cube")]
+pub use cube::launch;
 
 impl<B: Backend + ProductOps, C: CheckpointStrategy> ProductOps for Autodiff<B, C> {
     fn product(lhs: FloatTensor<Self>, rhs: FloatTensor<Self>) -> FloatTensor<Self> {
