@@ -5,8 +5,9 @@
 //! (docs/performance.md, Autotuning). On an H100 the mma routine with multi rows took 10-29 % less
 //! time on the network's six largest products (`bench --products`). [`product`] launches it on the
 //! cubecl backends, forward and in both gradients, and cubek's default where it declines (a GPU
-//! without tensor cores, a shape it does not tile); the CPU keeps burn's product. Under fusion the
-//! product is an operation of its own, which fusion does not merge with element-wise work.
+//! without tensor cores, a shape it does not tile); the CPU keeps burn's product. Under fusion it
+//! is an operation of its own, as burn's products were in this network's step (the same kernel
+//! launches). On an H200 the step's products took 63.6 instead of 84.7 ms (docs/performance.md).
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
