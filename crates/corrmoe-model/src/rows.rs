@@ -32,7 +32,7 @@ pub fn groups(rows: usize, device: &Device) -> usize {
 }
 
 /// The largest divisor of `rows` that is at most `sqrt(rows)` and [`MAX_GROUPS`].
-fn split(rows: usize) -> usize {
+pub(crate) fn split(rows: usize) -> usize {
     let mut g = rows.isqrt().clamp(1, MAX_GROUPS);
     while rows % g != 0 {
         g -= 1;

@@ -1017,14 +1017,15 @@ fn flow_attention_over_lavapipe_matches_the_cpu_kernel() {
     }
 }
 
-/// The cubecl backends' linear map (`kernels::product` in groups: cubek's default routine over
-/// lavapipe, where the tensor-core one declines) against the CPU kernel: values and the
-/// gradients of a strided input, the weight and the bias.
+/// The cubecl backends' linear map against the CPU kernel: values and the gradients of a strided
+/// input, the weight and the bias, through the map's own operations (`linear`: `kernels::product`
+/// and the gradients' sums in groups, cubek's default routine over lavapipe, where the tensor-core
+/// one declines) and through burn's (`in_groups`).
 #[cfg(feature = "wgpu")]
 #[test]
 fn linear_over_lavapipe_matches_the_cpu_kernel() {
     let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu).autodiff();
-    for (b, n, cin, cout, g) in [(2, 50, 37, 23, 4), (2, 300, 64, 128, 8)] {
+    for (b, n, cin, cout, g) in [(2, 50, 37, 23, 4), (2, 300, 64, 128, 8), (1, 7, 5, 3, 1)] {
         let (xs, ws) = (random(21, b * cin * n), random(22, cin * cout));
         let (bs, dy) = (random(23, cout), random(24, b * n * cout));
         let run = |device: &Device, groups: Option<usize>| {
@@ -1046,14 +1047,17 @@ fn linear_over_lavapipe_matches_the_cpu_kernel() {
                 values(bias.grad(&grads).unwrap()),
             ]
         };
-        let (got, want) = (run(&gpu, Some(g)), run(&Device::flex().autodiff(), None));
-        for (what, (got, want)) in ["y", "dx", "dW", "db"].iter().zip(got.iter().zip(&want)) {
-            assert_close(
-                &format!("{what} [{b}, {n}, {cin}] -> {cout}"),
-                got,
-                want,
-                1e-4,
-            );
+        let want = run(&Device::flex().autodiff(), None);
+        for (path, groups) in [("linear", None), ("in_groups", Some(g))] {
+            let got = run(&gpu, groups);
+            for (what, (got, want)) in ["y", "dx", "dW", "db"].iter().zip(got.iter().zip(&want)) {
+                assert_close(
+                    &format!("{path}: {what} [{b}, {n}, {cin}] -> {cout}"),
+                    got,
+                    want,
+                    1e-4,
+                );
+            }
         }
     }
 }

@@ -10,9 +10,13 @@
 
 use std::collections::HashMap;
 
+use burn::backend::{
+    Backend, Dispatch, Flex, TensorMetadata, backend_extension, tensor::FloatTensor,
+};
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
+use burn::tensor::Slice;
 use corrmoe_model::network::{PathVisitor, is_running_stat, visit_with_path};
 
 /// One parameter's place in a bucket.
@@ -106,10 +110,10 @@ impl Buckets {
         let mut by_id = HashMap::new();
         for (bucket, delta) in self.buckets.iter().zip(deltas) {
             for s in bucket {
-                by_id.insert(s.id, delta.clone().slice([s.offset..s.offset + s.len]));
+                by_id.insert(s.id, (delta.clone(), s.offset));
             }
         }
-        map_by_id(model, by_id, |value, delta| value - delta)
+        map_by_id(model, by_id, Replace::Subtract)
     }
 
     /// The running statistics as one flat tensor on `device` (`None` if the model has none).
@@ -146,48 +150,89 @@ impl Buckets {
         let by_id = self
             .stats
             .iter()
-            .map(|s| (s.id, flat.clone().slice([s.offset..s.offset + s.len])))
+            .map(|s| (s.id, (flat.clone(), s.offset)))
             .collect();
-        map_by_id(model, by_id, |_, value| value)
+        map_by_id(model, by_id, Replace::Assign)
     }
 }
 
-/// `model` with each tensor named in `by_id` replaced by `f(value, given)` (on the tensor's inner
-/// device), keeping its id and whether it requires a gradient.
-fn map_by_id<M: Module>(
-    model: M,
-    by_id: HashMap<ParamId, Tensor<1>>,
-    f: fn(Tensor<1>, Tensor<1>) -> Tensor<1>,
-) -> M {
-    struct Replace(
-        HashMap<ParamId, Tensor<1>>,
-        fn(Tensor<1>, Tensor<1>) -> Tensor<1>,
-    );
-    impl ModuleMapper for Replace {
+/// What [`map_by_id`] does with a tensor and the flat values given for it.
+#[derive(Clone, Copy)]
+enum Replace {
+    /// `value - given`.
+    Subtract,
+    /// `given`.
+    Assign,
+}
+
+/// `model` with each tensor named in `by_id` replaced as `how` says by the values of a flat
+/// tensor from an offset on (on the tensor's inner device), keeping its id and whether it requires
+/// a gradient.
+fn map_by_id<M: Module>(model: M, by_id: HashMap<ParamId, (Tensor<1>, usize)>, how: Replace) -> M {
+    struct Mapper(HashMap<ParamId, (Tensor<1>, usize)>, Replace);
+    impl ModuleMapper for Mapper {
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
             let (id, tensor, mapper) = param.consume();
-            let Some(given) = self.0.remove(&id) else {
+            let Some((flat, offset)) = self.0.remove(&id) else {
                 return Param::from_mapped_value(id, tensor, mapper);
             };
             let require_grad = tensor.is_require_grad();
-            let shape = tensor.shape();
-            let inner = tensor.inner().flatten::<1>(0, D - 1);
-            let mut updated = Tensor::from_inner((self.1)(inner, given).reshape(shape));
+            let value = tensor.inner();
+            let mut updated = Tensor::from_inner(match self.1 {
+                Replace::Subtract => subtract_part(value, flat, offset),
+                Replace::Assign => {
+                    let shape = value.shape();
+                    flat.slice([offset..offset + shape.num_elements()])
+                        .reshape(shape)
+                }
+            });
             if require_grad {
                 updated = updated.require_grad();
             }
             Param::from_mapped_value(id, updated, mapper)
         }
     }
-    let mut replace = Replace(by_id, f);
-    let model = model.map(&mut replace);
+    let mut mapper = Mapper(by_id, how);
+    let model = model.map(&mut mapper);
     assert!(
-        replace.0.is_empty(),
+        mapper.0.is_empty(),
         "the bucket layout names {} tensors the model does not have (built for another model?)",
-        replace.0.len()
+        mapper.0.len()
     );
     model
 }
+
+/// `value` minus its part of `flat`, the values from `offset` on in `value`'s shape:
+/// [`UpdateOps::subtract_part`].
+fn subtract_part<const D: usize>(value: Tensor<D>, flat: Tensor<1>, offset: usize) -> Tensor<D> {
+    Tensor::from_dispatch(<Dispatch as UpdateOps>::subtract_part(
+        value.into_dispatch(),
+        flat.into_dispatch(),
+        offset,
+    ))
+}
+
+/// The update of one parameter, as one operation under fusion: a slice, a reshape and a
+/// subtraction recorded for each of the network's 518 parameters were about a tenth of a GPU
+/// step's operations, which burn-fusion's server takes in one by one (docs/performance.md).
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
+pub trait UpdateOps: Backend {
+    #[fusion(dtype = value, shape = value)]
+    fn subtract_part(
+        value: FloatTensor<Self>,
+        flat: FloatTensor<Self>,
+        offset: usize,
+    ) -> FloatTensor<Self> {
+        let shape = value.shape();
+        let part = Self::float_slice(flat, &[Slice::from(offset..offset + shape.num_elements())]);
+        Self::float_sub(value, Self::float_reshape(part, shape))
+    }
+}
+
+impl UpdateOps for Flex {}
+
+#[cfg(feature = "cube")]
+impl UpdateOps for burn_cubecl::CubeBackend {}
 
 fn take(grads: &mut GradientsParams, id: ParamId, rank: usize) -> Option<Tensor<1>> {
     fn flat<const D: usize>(grads: &mut GradientsParams, id: ParamId) -> Option<Tensor<1>> {

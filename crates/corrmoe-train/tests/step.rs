@@ -160,3 +160,36 @@ fn adam_on_buckets_takes_burn_s_adam_steps_and_resumes_exactly() {
         .unwrap_err();
     assert!(err.to_string().contains("values"), "{err}");
 }
+
+/// The update on the cubecl backends (each parameter's part of its bucket subtracted in one fusion
+/// operation) against the CPU's, over lavapipe: parameters in buckets of their own and sharing one.
+#[cfg(feature = "wgpu")]
+#[test]
+fn adam_on_buckets_over_lavapipe_takes_the_cpu_steps() {
+    let start = linear(&Device::flex().autodiff());
+    let steps = |plain: Device, bucket_elems: usize| {
+        let dev = plain.clone().autodiff();
+        let mut model = start.clone().fork(&dev);
+        let buckets = Buckets::new(&model, bucket_elems);
+        let mut adam = Adam::new(1e-8);
+        for step in 0..3 {
+            let flat = buckets.flatten(&mut gradient(&model, &dev, step), &plain);
+            model = buckets.apply(model, adam.step(1e-2, &flat));
+        }
+        weights(&model)
+    };
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu);
+    for bucket_elems in [7, 1 << 20] {
+        let (want, got) = (
+            steps(Device::flex(), bucket_elems),
+            steps(gpu.clone(), bucket_elems),
+        );
+        assert_eq!(got.len(), want.len());
+        for (a, b) in got.iter().zip(&want) {
+            assert!(
+                (a - b).abs() < 1e-5,
+                "buckets of {bucket_elems}: {a} vs {b}"
+            );
+        }
+    }
+}

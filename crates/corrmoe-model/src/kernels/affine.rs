@@ -1,11 +1,17 @@
-//! Linear layers, `x W + b`, with products of their own on the CPU.
+//! Linear layers, `x W + b`, as one operation of their own forward and one per gradient.
 //!
 //! burn-flex builds every product's output twice: a zeroed byte vector, then an aligned copy of it
 //! (cubecl's `Bytes::from_bytes_vec` copies whatever its controller reports as byte-aligned), both
 //! on fresh pages. For the edge layers (`[B N k, 128]`, 9 MB at B = 2, N = 1000) that made one
 //! product 13-16 ms where the `gemm` call itself takes 4-6 ms. On flex f32 tensors [`linear`] calls
-//! the `gemm` crate (the one burn-flex uses) into a `Vec<f32>` of its own, forward and backward;
-//! the cubecl backends run [`crate::kernels::product`], with the rows in groups (`crate::rows`).
+//! the `gemm` crate (the one burn-flex uses) into a `Vec<f32>` of its own, forward and backward.
+//!
+//! On the cubecl backends (`cube`) each is one fusion operation that launches
+//! [`crate::kernels::product`] and burn-cubecl's kernels itself, the gradients' sums over the rows
+//! in two levels (`crate::rows`). Composed of burn's operations ([`in_groups`]), a linear layer
+//! recorded 6 operations more forward and 8 more backward (reshapes into groups, the bias spread
+//! to them, their gradients), and burn-fusion's server takes in every recorded operation one by
+//! one: most of a GPU step's host time (docs/performance.md).
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
@@ -14,25 +20,28 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension, tensor::FloatTensor};
 use burn::module::Param;
 use burn::nn::Linear;
-use burn::tensor::{DType, Device, Shape, Tensor, TensorData};
+use burn::tensor::{DType, Shape, Tensor, TensorData};
 use rayon::prelude::*;
 
 use crate::kernels::product;
 use crate::rows;
+
+#[cfg(feature = "cube")]
+mod cube;
 
 /// `layer.forward(x)`, through [`linear`].
 pub fn apply<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     linear(x, layer.weight.val(), layer.bias.as_ref().map(Param::val))
 }
 
-/// `x W + b` over the last axis of `x: [.., Cin]`, `W: [Cin, Cout]`, `b: [Cout]`: the kernels
-/// below on the CPU, burn's `linear` elsewhere.
+/// `x W + b` over the last axis of `x: [.., Cin]`, `W: [Cin, Cout]`, `b: [Cout]`: the map's own
+/// operations on f32 tensors, [`in_groups`] otherwise.
 pub fn linear<const D: usize>(
     x: Tensor<D>,
     weight: Tensor<2>,
     bias: Option<Tensor<1>>,
 ) -> Tensor<D> {
-    if x.dtype() != DType::F32 || x.device().without_autodiff() != Device::flex() {
+    if x.dtype() != DType::F32 {
         let rows = x.shape().num_elements() / weight.dims()[0];
         let g = rows::groups(rows, &x.device());
         return in_groups(x, weight, bias, g);
@@ -46,10 +55,10 @@ pub fn linear<const D: usize>(
     ))
 }
 
-/// `x W + b` with the rows of `x` in `g` groups ([`rows::groups`] on the GPU backends): a
-/// batched product, so that the weight gradient is `g` products summed over the groups and the
-/// bias gradient a sum in two levels (burn's `linear` computes both over all rows at once, which
-/// the GPU backends run on a few threads).
+/// `x W + b` in burn's operations, with the rows of `x` in `g` groups ([`rows::groups`] on the GPU
+/// backends): a batched product, so that the weight gradient is `g` products summed over the
+/// groups and the bias gradient a sum in two levels (burn's `linear` computes both over all rows at
+/// once, which the GPU backends run on a few threads).
 pub fn in_groups<const D: usize>(
     x: Tensor<D>,
     weight: Tensor<2>,
@@ -68,9 +77,15 @@ pub fn in_groups<const D: usize>(
     y.reshape(dims)
 }
 
-/// The map, for the backends that have a kernel of their own.
-#[backend_extension(Flex, Autodiff)]
+/// The map.
+#[backend_extension(
+    Flex,
+    Cube: cfg(feature = "cube"),
+    Fusion: cfg(feature = "cube"),
+    Autodiff
+)]
 pub trait AffineOps: Backend {
+    #[fusion(dtype = x, shape = with_last(x, weight[1]))]
     fn affine(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -78,15 +93,19 @@ pub trait AffineOps: Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// Its gradients, on the backends under autodiff that have the kernel.
+/// Its gradients, on the backends under autodiff.
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
 pub trait AffineBackward: Backend {
     /// `grad Wᵀ`, the gradient of `x`.
+    #[fusion(dtype = grad, shape = with_last(grad, weight[0]))]
     fn affine_backward_x(weight: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// `xᵀ grad` over all rows, the gradient of `W`.
+    #[fusion(dtype = grad, shape = Shape::new([x[x.num_dims() - 1], grad[grad.num_dims() - 1]]))]
     fn affine_backward_weight(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// The sum of `grad`'s rows, the gradient of `b`.
+    #[fusion(dtype = grad, shape = Shape::new([grad[grad.num_dims() - 1]]))]
     fn affine_backward_bias(grad: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
@@ -342,6 +361,7 @@ pub(crate) fn column_sums(rows: &[f32], width: usize) -> Vec<f32> {
     sum
 }
 
+/// `shape` with its last dimension `last`.
 fn with_last(shape: &Shape, last: usize) -> Shape {
     let mut dims = shape.to_vec();
     *dims.last_mut().expect("linear: a tensor of rank 0") = last;

@@ -2,10 +2,12 @@
 //! matrix product on the GPU backends ([`product`]).
 //!
 //! Each is a burn backend extension. GELU and the linear map have flex kernels of their own,
-//! forward and backward, where burn-flex's operation was the slow part of the CPU step, and keep
-//! burn's operations on the cubecl backends, which their fusion handles; the product launches a
-//! cubek routine burn-cubecl does not choose. Kernels that serve one layer live beside it instead
-//! (flow attention's in [`crate::flow_attention::cpu`]).
+//! forward and backward, where burn-flex's operation was the slow part of the CPU step. On the
+//! cubecl backends GELU keeps burn's operations, which their fusion merges with its neighbours;
+//! the linear map is one fusion operation forward and one per gradient, which launch the product
+//! and burn-cubecl's kernels themselves; the product launches a cubek routine burn-cubecl does not
+//! choose. Kernels that serve one layer live beside it instead (flow attention's in
+//! [`crate::flow_attention::cpu`]).
 
 pub mod affine;
 pub mod gelu;
