@@ -52,12 +52,16 @@ def main():
     path, top = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 15
     rows = launches(path)
     period, start = step_period([r[0] for r in rows])
+    warm_up = rows[start:start + period]
     step = rows[start + period:start + 2 * period]
     if len(step) < period:
-        sys.exit(f"{path}: {len(rows)} launches hold one step of {period} and part of the next; profile more (--launch-count)")
+        # the profiled launches end inside the timed step: the warm-up step, whole, instead
+        print(f"{path}: {len(rows)} launches hold one step of {period} and part of the next "
+              "(more with NCU_LAUNCHES): the warm-up step's kernels")
+        step, start = warm_up, start - period
     total = sum(r[1] for r in step) / 1e6
     print(f"one training step: {period} launches from launch {start + period}, {total:.1f} ms of GPU time "
-          f"(kernels one at a time; the warm-up step before it: {sum(r[1] for r in rows[start:start + period]) / 1e6:.1f} ms)\n")
+          f"(kernels one at a time; the warm-up step: {sum(r[1] for r in warm_up) / 1e6:.1f} ms)\n")
     by_kind = collections.defaultdict(lambda: [0, 0.0])
     for r in step:
         k = by_kind[kind(r[0])]
