@@ -4,12 +4,10 @@
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::prelude::*;
-use burn::tensor::activation::sigmoid;
 
 use crate::affine::{self, apply};
-use crate::gelu::gelu;
 use crate::knn::gather_neighbours;
-use crate::layers::{BatchNorm, PointCn, linear};
+use crate::layers::{Activation, BatchNorm, PointCn, linear};
 use crate::rows;
 
 /// `Linear -> BN -> GELU -> Linear -> BN`: the gate MLP of the three attentions.
@@ -33,8 +31,9 @@ impl GateMlp {
 
     /// The sigmoid gate of a squeezed descriptor (channels last).
     pub fn gate<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let h = gelu(self.bn1.forward(apply(&self.fc1, x)));
-        sigmoid(self.bn2.forward(apply(&self.fc2, h)))
+        let h = self.bn1.forward_then(apply(&self.fc1, x), Activation::Gelu);
+        self.bn2
+            .forward_then(apply(&self.fc2, h), Activation::Sigmoid)
     }
 }
 
@@ -143,13 +142,13 @@ impl AnnularConv {
     /// `[B, N, k, C] -> [B, N, C]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
         let [b, n, k, c] = x.dims();
-        let rings = gelu(
-            self.ring_bn
-                .forward(apply(&self.ring, x.reshape([b, n, k / 3, 3 * c]))),
+        let rings = self.ring_bn.forward_then(
+            apply(&self.ring, x.reshape([b, n, k / 3, 3 * c])),
+            Activation::Gelu,
         );
-        gelu(
-            self.merge_bn
-                .forward(apply(&self.merge, rings.reshape([b, n, k / 3 * c]))),
+        self.merge_bn.forward_then(
+            apply(&self.merge, rings.reshape([b, n, k / 3 * c])),
+            Activation::Gelu,
         )
     }
 }

@@ -4,11 +4,10 @@
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use crate::affine::apply;
 use crate::knn::knn_indices;
-use crate::layers::{BatchNorm, ResBlock, linear};
+use crate::layers::{Activation, BatchNorm, ResBlock, linear};
 use crate::mdab::{AnnularConv, Mdab};
 use crate::moe::BiFusion;
 use crate::order_aware::OrderAware;
@@ -98,7 +97,9 @@ impl PruningStage {
         assert_eq!(pmix.len(), SITES_PER_STAGE);
         let [b, n, _] = x.dims();
         let eps = self.pmix_eps;
-        let f = relu(self.stem_bn.forward(apply(&self.stem, x)));
+        let f = self
+            .stem_bn
+            .forward_then(apply(&self.stem, x), Activation::Relu);
         let f = self.stem_blocks.iter().fold(f, |f, blk| blk.forward(f));
         let fm = mix(f, pmix[0].as_ref(), eps);
         let fi = mix(self.implicit.forward(fm.clone()), pmix[1].as_ref(), eps);

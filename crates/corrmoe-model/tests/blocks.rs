@@ -1061,3 +1061,62 @@ fn linear_over_lavapipe_matches_the_cpu_kernel() {
         }
     }
 }
+
+/// The cubecl backends' norms over rows (kernels of their own, the activation after them inside)
+/// against the CPU's burn operations: outputs, the gradients of the input, `γ` and `β`, and the
+/// running estimates, for a batch norm with the channels last and the batch norm of the instance
+/// norm, each followed by every activation, on inputs whose mean is 50 times their spread (a
+/// variance taken as `E x² - (E x)²` in f32 fails here).
+#[cfg(feature = "wgpu")]
+#[test]
+fn norms_over_lavapipe_match_the_cpu() {
+    use burn::module::Param;
+    use corrmoe_model::layers::{Activation, BatchNorm};
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu).autodiff();
+    for (b, l, c) in [(2, 300, 16), (3, 7, 5), (1, 97, 33)] {
+        let xs: Vec<f32> = random(31, b * l * c).iter().map(|v| 50.0 + v).collect();
+        let (dy, gs, bs) = (random(32, b * l * c), random(33, c), random(34, c));
+        let run = |device: &Device, instance: bool, then: Activation| {
+            let tensor1 = |v: &[f32]| Tensor::<1>::from_floats(v, device);
+            let mut bn = BatchNorm::new(c, device);
+            bn.gamma = Param::from_tensor(tensor1(&gs) + 1.0);
+            bn.beta = Param::from_tensor(tensor1(&bs));
+            let x = tensor3(&xs, [b, c, l], device).swap_dims(1, 2); // strided
+            let x = x.require_grad();
+            let y = match instance {
+                true => bn.forward_instance_normed_then(x.clone(), 1e-3, then),
+                false => bn.forward_then(x.clone(), then),
+            };
+            let grads = (y.clone() * tensor3(&dy, [b, l, c], device))
+                .sum()
+                .backward();
+            [
+                values(y),
+                values(x.grad(&grads).unwrap()),
+                values(bn.gamma.val().grad(&grads).unwrap()),
+                values(bn.beta.val().grad(&grads).unwrap()),
+                values(bn.running_mean.value_sync()),
+                values(bn.running_var.value_sync()),
+            ]
+        };
+        let what = ["y", "dx", "dgamma", "dbeta", "running mean", "running var"];
+        for instance in [false, true] {
+            for then in [
+                Activation::Identity,
+                Activation::Relu,
+                Activation::Gelu,
+                Activation::Sigmoid,
+            ] {
+                let want = run(&Device::flex().autodiff(), instance, then);
+                let got = run(&gpu, instance, then);
+                // the CPU's one-level sums of values near 50 are the larger error, up to 5e-4 on
+                // the parameters' gradients (sums over all rows)
+                for (i, (got, want)) in got.iter().zip(&want).enumerate() {
+                    let tol = if i == 2 || i == 3 { 1e-3 } else { 2e-4 };
+                    let case = format!("instance {instance}, {then:?}, [{b}, {l}, {c}]");
+                    assert_close(&format!("{case}: {}", what[i]), got, want, tol);
+                }
+            }
+        }
+    }
+}

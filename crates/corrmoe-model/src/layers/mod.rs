@@ -4,7 +4,7 @@
 use burn::module::{Flag, Module, Param, RunningState};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, sigmoid};
 
 use crate::affine::apply;
 use crate::gelu::gelu;
@@ -15,6 +15,28 @@ mod norm_ops;
 /// A per-point linear map (the peers' `Conv2d(1x1)`), PyTorch's default initialisation.
 pub fn linear(cin: usize, cout: usize, device: &Device) -> Linear {
     LinearConfig::new(cin, cout).init(device)
+}
+
+/// The activation after a batch norm ([`BatchNorm::forward_then`]): inside the norm's own
+/// operation on the GPU backends in training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Activation {
+    Identity,
+    Relu,
+    /// Exact GELU ([`gelu`]).
+    Gelu,
+    Sigmoid,
+}
+
+impl Activation {
+    pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
+        match self {
+            Activation::Identity => x,
+            Activation::Relu => relu(x),
+            Activation::Gelu => gelu(x),
+            Activation::Sigmoid => sigmoid(x),
+        }
+    }
 }
 
 /// Batch norm over every axis but the last (channels-last `BatchNorm2d`).
@@ -48,40 +70,43 @@ impl BatchNorm {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        self.forward_then(x, Activation::Identity)
+    }
+
+    /// `then` of [`Self::forward`]: on the GPU backends one operation in training.
+    pub fn forward_then<const D: usize>(&self, x: Tensor<D>, then: Activation) -> Tensor<D> {
         let dims = x.dims();
         let c = dims[D - 1];
         let rows = x.shape().num_elements() / c;
         let g = rows::groups(rows, &x.device());
-        self.forward_in_groups(x.reshape([g, rows / g, c]))
-            .reshape(dims)
+        let x = x.reshape([1, g, rows / g, c]);
+        self.over_rows(x, None, then).reshape(dims)
     }
 
     /// [`Self::forward`] of `x: [G, M, C]`, the rows in `G` groups (`crate::rows`).
     pub fn forward_in_groups(&self, x: Tensor<3>) -> Tensor<3> {
-        self.forward_on_axis(x, 2)
+        let [g, m, c] = x.dims();
+        self.over_rows(x.reshape([1, g, m, c]), None, Activation::Identity)
+            .reshape([g, m, c])
     }
 
     /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
     /// 0.22.1's fusion got the backward of the transposed form wrong (the order-aware filter's
     /// gradients on the GPU were off by 10^4, then NaN).
     pub fn forward_axis1(&self, x: Tensor<3>) -> Tensor<3> {
-        self.forward_on_axis(x, 1)
-    }
-
-    /// Batch norm of `x` with the channels on `axis` (1 or 2).
-    fn forward_on_axis(&self, x: Tensor<3>, axis: usize) -> Tensor<3> {
-        let c = x.dims()[axis];
+        let c = x.dims()[1];
         if self.uses_batch_stats(&x) {
             let rows = x.shape().num_elements() / c;
             let (gamma, beta) = (self.gamma.val(), self.beta.val());
-            let (y, mean, var) = norm_ops::batch_norm(x, gamma, beta, self.eps, axis);
-            self.track(Some(mean), var, rows);
+            let (y, mean, var) = norm_ops::batch_norm_axis1(x, gamma, beta, self.eps);
+            let unbiased = var * (rows as f64 / (rows.max(2) - 1) as f64);
+            let m = self.momentum;
+            let (rm, rv) = self.running(&unbiased.device());
+            self.commit([rm * (1.0 - m) + mean * m, rv * (1.0 - m) + unbiased * m]);
             return y;
         }
         let (mean, var) = self.running(&x.device());
-        let mut dims = [1; 3];
-        dims[axis] = c;
-        let per_channel = |t: Tensor<1>| t.reshape(dims);
+        let per_channel = |t: Tensor<1>| t.reshape([1, c, 1]);
         (x - per_channel(mean)) / per_channel((var + self.eps).sqrt())
             * per_channel(self.gamma.val())
             + per_channel(self.beta.val())
@@ -95,54 +120,79 @@ impl BatchNorm {
     /// element-wise passes, forward and backward. Every instance norm of the network is
     /// followed by a batch norm.
     pub fn forward_instance_normed(&self, x: Tensor<3>, eps: f64) -> Tensor<3> {
+        self.forward_instance_normed_then(x, eps, Activation::Identity)
+    }
+
+    /// `then` of [`Self::forward_instance_normed`]: on the GPU backends one operation in training.
+    pub fn forward_instance_normed_then(
+        &self,
+        x: Tensor<3>,
+        eps: f64,
+        then: Activation,
+    ) -> Tensor<3> {
         let [b, l, c] = x.dims();
         let g = rows::groups(l, &x.device());
-        self.instance_normed_in_groups(x.reshape([b, g, l / g, c]), eps)
+        self.over_rows(x.reshape([b, g, l / g, c]), Some(eps), then)
             .reshape([b, l, c])
     }
 
     /// [`Self::forward_instance_normed`] of `x: [B, G, M, C]`, each sample's `L` entries in `G`
     /// groups (`crate::rows`).
     pub fn instance_normed_in_groups(&self, x: Tensor<4>, eps: f64) -> Tensor<4> {
-        let [b, g, m, c] = x.dims();
+        self.over_rows(x, Some(eps), Activation::Identity)
+    }
+
+    /// `then` of the batch norm (`instance_eps: None`; `x: [1, G, M, C]`) or the batch norm of
+    /// the instance norm of `x: [B, G, M, C]`.
+    fn over_rows(&self, x: Tensor<4>, instance_eps: Option<f64>, then: Activation) -> Tensor<4> {
         if self.uses_batch_stats(&x) {
+            // the flex backend's GELU is a kernel of its own (crate::gelu): applied apart there
+            let (inside, after) = match x.device().without_autodiff() == Device::flex() {
+                true => (Activation::Identity, then),
+                false => (then, Activation::Identity),
+            };
+            let norm = norm_ops::RowNorm {
+                instance_eps,
+                eps: self.eps,
+                momentum: self.momentum,
+                then: inside,
+            };
             let (gamma, beta) = (self.gamma.val(), self.beta.val());
-            let (y, batch_var) = norm_ops::instance_batch_norm(x, gamma, beta, eps, self.eps);
-            self.track(None, batch_var, b * g * m);
-            return y;
+            let (mean, var) = self.running(&x.device());
+            let (y, running) = norm_ops::row_norm(x, gamma, beta, [mean, var], norm);
+            self.commit(running);
+            return after.apply(y);
         }
-        let mean = rows::mean_rows(x.clone()); // [B,1,1,C]
-        let centred = x - rows::per_group(mean, g);
-        let inv_std = (rows::mean_rows(centred.clone().square()) + eps)
-            .sqrt()
-            .recip();
-        let (bn_mean, bn_var) = self.running(&centred.device());
+        let [b, g, _, c] = x.dims();
+        let (bn_mean, bn_var) = self.running(&x.device());
         let gain = self.gamma.val() / (bn_var + self.eps).sqrt(); // [C]
         let shift = self.beta.val() - bn_mean * gain.clone();
-        let scale = rows::per_group(inv_std * gain.reshape([1, 1, 1, c]), g); // [B,G,1,C]
-        let shift = shift.reshape([1, 1, 1, c]).expand([b, g, 1, c]); // summed axis by axis
-        centred * scale + shift
+        let y = match instance_eps {
+            None => x * gain.reshape([1, 1, 1, c]) + shift.reshape([1, 1, 1, c]),
+            Some(eps) => {
+                let mean = rows::mean_rows(x.clone()); // [B,1,1,C]
+                let centred = x - rows::per_group(mean, g);
+                let inv_std = (rows::mean_rows(centred.clone().square()) + eps)
+                    .sqrt()
+                    .recip();
+                let scale = rows::per_group(inv_std * gain.reshape([1, 1, 1, c]), g); // [B,G,1,C]
+                let shift = shift.reshape([1, 1, 1, c]).expand([b, g, 1, c]); // summed axis by axis
+                centred * scale + shift
+            }
+        };
+        then.apply(y)
     }
 
     fn uses_batch_stats<const D: usize>(&self, x: &Tensor<D>) -> bool {
         x.device().is_autodiff() && self.batch_stats.is_enabled()
     }
 
-    /// Folds a batch's mean (`None`: zero) and biased variance over `rows` entries into the
-    /// running estimates.
-    fn track(&self, mean: Option<Tensor<1>>, var: Tensor<1>, rows: usize) {
-        let unbiased = var.detach() * (rows as f64 / (rows.max(2) - 1) as f64);
-        let m = self.momentum;
-        let (rm, rv) = self.running(&unbiased.device());
-        let rm = rm * (1.0 - m);
-        self.running_mean.update(match mean {
-            Some(mean) => (rm + mean.detach() * m).detach(),
-            None => rm.detach(),
-        });
-        self.running_var
-            .update((rv * (1.0 - m) + unbiased * m).detach());
-        // Commit now (burn keeps an update pending per thread until the next read): a module
-        // visitor then sees this step's estimates, which the training step averages over ranks.
+    /// Stores new running estimates `[mean, var]`, and commits them now (burn keeps an update
+    /// pending per thread until the next read): a module visitor then sees this step's estimates,
+    /// which the training step averages over ranks.
+    fn commit(&self, [mean, var]: [Tensor<1>; 2]) {
+        self.running_mean.update(mean.detach());
+        self.running_var.update(var.detach());
         self.running_mean.value_sync();
         self.running_var.value_sync();
     }
@@ -207,12 +257,12 @@ impl ResBlock {
 
     /// `x: [B, L, Cin]` -> `[B, L, Cout]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self
-            .bn1
-            .forward_instance_normed(apply(&self.fc1, x.clone()), 1e-5);
-        let h = self
-            .bn2
-            .forward_instance_normed(apply(&self.fc2, relu(h)), 1e-5);
+        let h = self.bn1.forward_instance_normed_then(
+            apply(&self.fc1, x.clone()),
+            1e-5,
+            Activation::Relu,
+        );
+        let h = self.bn2.forward_instance_normed(apply(&self.fc2, h), 1e-5);
         let short = match &self.shortcut {
             Some(fc) => apply(fc, x),
             None => x,
@@ -243,8 +293,15 @@ impl PointCn {
 
     /// `x: [B, L, C]` with the instance norm over all `L` entries.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = apply(&self.fc1, gelu(self.bn1.forward_instance_normed(x, 1e-3)));
-        apply(&self.fc2, gelu(self.bn2.forward_instance_normed(h, 1e-3)))
+        let gelu = Activation::Gelu;
+        let h = apply(
+            &self.fc1,
+            self.bn1.forward_instance_normed_then(x, 1e-3, gelu),
+        );
+        apply(
+            &self.fc2,
+            self.bn2.forward_instance_normed_then(h, 1e-3, gelu),
+        )
     }
 }
 
@@ -264,6 +321,9 @@ impl PreActLinear {
     }
 
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        apply(&self.fc, relu(self.bn.forward_instance_normed(x, 1e-3)))
+        let h = self
+            .bn
+            .forward_instance_normed_then(x, 1e-3, Activation::Relu);
+        apply(&self.fc, h)
     }
 }

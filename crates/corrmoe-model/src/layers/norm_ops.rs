@@ -18,8 +18,14 @@
 //!   norm's, their constant terms cancelled.
 //!
 //! Inputs come with their rows in groups (`crate::rows`), and every sum over rows is taken in two
-//! levels. Every backend runs the same burn operations (the default bodies below), so fusion still
-//! merges them with their neighbours.
+//! levels. The flex backend runs burn's operations (the default bodies below). On the cubecl
+//! backends each norm over rows (a batch norm with the channels last, the batch norm of the
+//! instance norm) is one fusion operation forward and one backward ([`RowNormOps`], kernels of
+//! their own in [`cube`]), with the activation that follows it and the update of its running
+//! estimates inside: composed of burn's operations a batch norm recorded 57 operations of a
+//! training step, the batch norm of the instance norm 76, and a GELU after either 16 more. The
+//! layer norm and the batch norm over axis 1 keep burn's operations, which fusion merges with
+//! their neighbours.
 
 use burn::backend::Dispatch;
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
@@ -30,22 +36,24 @@ use burn::backend::{
 };
 use burn::tensor::{Shape, Tensor};
 
-/// Batch norm with batch statistics of `x: [G, M, C]` (rows in groups; `channel_axis` 2) or
-/// `[B, C, L]` (1), with the batch mean and biased variance `[C]`, without gradient:
-/// [`NormOps::batch_norm`].
-pub fn batch_norm(
+use super::Activation;
+
+#[cfg(feature = "cube")]
+mod cube;
+
+/// Batch norm with batch statistics of `x: [B, C, L]` (the channels on axis 1), with the batch
+/// mean and biased variance `[C]`, without gradient: [`NormOps::batch_norm_axis1`].
+pub fn batch_norm_axis1(
     x: Tensor<3>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
     eps: f64,
-    channel_axis: usize,
 ) -> (Tensor<3>, Tensor<1>, Tensor<1>) {
-    let (y, mean, var) = <Dispatch as NormOps>::batch_norm(
+    let (y, mean, var) = <Dispatch as NormOps>::batch_norm_axis1(
         x.into_dispatch(),
         gamma.into_dispatch(),
         beta.into_dispatch(),
         eps,
-        channel_axis,
     );
     (
         Tensor::from_dispatch(y),
@@ -64,39 +72,41 @@ pub fn layer_norm(x: Tensor<3>, gamma: Tensor<1>, beta: Tensor<1>, eps: f64) -> 
     ))
 }
 
-/// The batch norm (batch statistics) of the instance norm of `x: [B, G, M, C]`, with the batch
-/// variance `[C]` of the instance norm, without gradient: [`NormOps::instance_batch_norm`].
-pub fn instance_batch_norm(
+/// `norm` of `x: [B, G, M, C]` with batch statistics, and the running mean and variance `[C]`
+/// updated with them (without gradient): [`NormOps::row_norm`].
+pub fn row_norm(
     x: Tensor<4>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
-    eps: f64,
-    bn_eps: f64,
-) -> (Tensor<4>, Tensor<1>) {
-    let (y, batch_var) = <Dispatch as NormOps>::instance_batch_norm(
+    running: [Tensor<1>; 2],
+    norm: RowNorm,
+) -> (Tensor<4>, [Tensor<1>; 2]) {
+    let [mean, var] = running.map(Tensor::into_dispatch);
+    let (y, mean, var) = <Dispatch as NormOps>::row_norm(
         x.into_dispatch(),
         gamma.into_dispatch(),
         beta.into_dispatch(),
-        eps,
-        bn_eps,
+        mean,
+        var,
+        norm,
     );
-    (Tensor::from_dispatch(y), Tensor::from_dispatch(batch_var))
+    let running = [mean, var].map(Tensor::from_dispatch);
+    (Tensor::from_dispatch(y), running)
 }
 
 /// The operations, for every backend the network runs on.
-#[backend_extension(Flex, Cube: cfg(any(feature = "cuda", feature = "wgpu")), Autodiff)]
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Autodiff)]
 pub trait NormOps: Backend {
-    /// Batch norm with batch statistics of `x`, `[G, M, C]` (its rows in `G` groups) or `[B, C,
-    /// L]` (`channel_axis` 2 or 1), `gamma` and `beta: [C]`: the output, and the batch mean and
-    /// biased variance `[C]` (for the running estimates; they carry no gradient).
-    fn batch_norm(
+    /// Batch norm with batch statistics of `x: [B, C, L]`, `gamma` and `beta: [C]`: the output,
+    /// and the batch mean and biased variance `[C]` (for the running estimates; they carry no
+    /// gradient).
+    fn batch_norm_axis1(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
-        channel_axis: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let f = Standard::<Self>::batch(x, gamma, beta, eps, channel_axis);
+        let f = Standard::<Self>::batch(x, gamma, beta, eps);
         (f.y, f.mean, f.var)
     }
 
@@ -111,31 +121,302 @@ pub trait NormOps: Backend {
         Standard::<Self>::layer(x, gamma, beta, eps).y
     }
 
-    /// `x: [B, G, M, C]` (each sample's entries in `G` groups of `M`), `gamma` and `beta: [C]`:
-    /// the batch norm (batch statistics) of the instance norm, and the batch variance `[C]` of the
-    /// instance norm (for the running estimate; it carries no gradient).
-    fn instance_batch_norm(
+    /// `norm` of `x: [B, G, M, C]` (each sample's rows in `G` groups of `M`), `gamma`, `beta` and
+    /// the running estimates `[C]`: the output and the updated estimates (no gradient).
+    fn row_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        eps: f64,
-        bn_eps: f64,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let f = InstanceBatch::<Self>::new(x, gamma, beta, eps, bn_eps);
-        (f.y, f.batch_var)
+        running_mean: FloatTensor<Self>,
+        running_var: FloatTensor<Self>,
+        norm: RowNorm,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let f = rows_composed::<Self>(x, gamma, beta, running_mean, running_var, norm);
+        (f.y, f.running_mean, f.running_var)
     }
 }
 
 impl NormOps for Flex {}
 
-#[cfg(any(feature = "cuda", feature = "wgpu"))]
+#[cfg(feature = "cube")]
 impl NormOps for burn::backend::Cube {}
 
-/// Which axes a [`Standard`] norm normalises over, of `x: [G, M, C]` or `[B, C, L]`.
+/// A norm over the rows of `x: [B, G, M, C]` (each sample's `G M` rows in `G` groups), the
+/// activation after it, and how its running estimates follow the batch's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowNorm {
+    /// `Some(eps)`: the instance norm over each sample's rows (no affine parameters) before the
+    /// batch norm; `None`: the batch norm alone, over all rows (`B` is 1).
+    pub instance_eps: Option<f64>,
+    pub eps: f64,
+    /// The running estimates' step towards the batch's (unbiased) statistics.
+    pub momentum: f64,
+    /// Applied to the norm's output: [`Activation::Identity`] on the flex backend, whose GELU has
+    /// a kernel of its own (`crate::gelu`).
+    pub then: Activation,
+}
+
+impl RowNorm {
+    /// The running estimates moved towards the batch mean (`None`: zero) and biased variance
+    /// `[C]` over `rows` rows (the variance unbiased, as PyTorch does).
+    fn track<B: Backend>(
+        self,
+        running: [FloatTensor<B>; 2],
+        (mean, var): (Option<FloatTensor<B>>, FloatTensor<B>),
+        rows: usize,
+    ) -> [FloatTensor<B>; 2] {
+        let unbias = rows as f64 / (rows.max(2) - 1) as f64;
+        let m = self.momentum;
+        let [rm, rv] = running.map(|t| B::float_mul_scalar(t, (1.0 - m).into()));
+        let rm = match mean {
+            Some(mean) => B::float_add(rm, B::float_mul_scalar(mean, m.into())),
+            None => rm,
+        };
+        [
+            rm,
+            B::float_add(rv, B::float_mul_scalar(var, (m * unbias).into())),
+        ]
+    }
+}
+
+/// The norms over rows in training, forward and backward, on the backends under autodiff. `mean`
+/// and `var` are `x`'s mean and biased variance per sample and channel, `[B, 1, 1, C]`, `a` and
+/// `b` the factors of `x` before the activation (`a x + b`, `[B, 1, 1, C]`).
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
+pub trait RowNormOps: Backend {
+    /// `norm` of `x: [B, G, M, C]` with `gamma`, `beta` and the running estimates `[C]`:
+    /// `(y, mean, var, a, b, running_mean, running_var)`.
+    #[fusion(meta = |x, gamma, _beta, _rm, _rv, _norm| (
+        x.clone(),
+        stats_spec(x),
+        stats_spec(x),
+        stats_spec(x),
+        stats_spec(x),
+        gamma.clone(),
+        gamma.clone(),
+    ))]
+    #[allow(clippy::type_complexity)]
+    fn row_norm(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        running_mean: FloatTensor<Self>,
+        running_var: FloatTensor<Self>,
+        norm: RowNorm,
+    ) -> (
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+        FloatTensor<Self>,
+    ) {
+        let f = rows_composed::<Self>(x, gamma, beta, running_mean, running_var, norm);
+        let s = f.saved;
+        (f.y, s.mean, s.var, s.a, s.b, f.running_mean, f.running_var)
+    }
+
+    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`.
+    #[fusion(meta = |_x, _mean, _var, _a, _b, gamma, dy, _norm| (
+        dy.clone(),
+        gamma.clone(),
+        gamma.clone(),
+    ))]
+    #[allow(clippy::too_many_arguments)]
+    fn row_norm_backward(
+        x: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        var: FloatTensor<Self>,
+        _a: FloatTensor<Self>,
+        _b: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        norm: RowNorm,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        rows_backward_composed::<Self>(x, mean, var, gamma, dy, norm)
+    }
+}
+
+impl RowNormOps for Flex {}
+
+/// A per-sample statistic of `x: [B, G, M, C]`: `[B, 1, 1, C]`.
+#[cfg(feature = "cube")]
+fn stats_spec(
+    x: &burn::backend::fusion::custom::TensorSpec,
+) -> burn::backend::fusion::custom::TensorSpec {
+    let s = &x.shape;
+    burn::backend::fusion::custom::TensorSpec::new(Shape::new([s[0], 1, 1, s[3]]), x.dtype)
+}
+
+/// A norm over rows' forward: its output, what its backward keeps, the updated running estimates.
+struct Rows<B: Backend> {
+    y: FloatTensor<B>,
+    saved: RowsSaved<B>,
+    running_mean: FloatTensor<B>,
+    running_var: FloatTensor<B>,
+}
+
+/// The forward in burn's operations, without an activation (the flex backend's: [`RowNorm`]).
+fn rows_composed<B: Backend>(
+    x: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+    beta: FloatTensor<B>,
+    running_mean: FloatTensor<B>,
+    running_var: FloatTensor<B>,
+    norm: RowNorm,
+) -> Rows<B> {
+    assert_eq!(
+        norm.then,
+        Activation::Identity,
+        "a norm's burn operations take no activation"
+    );
+    let [b, g, m, c] = dims::<B, 4>(&x);
+    let per_channel = Shape::new([1, 1, 1, c]);
+    let channels = Shape::new([c]);
+    let mean = mean_rows::<B>(x.clone());
+    let centred = B::float_sub(x.clone(), mean.clone());
+    let var = mean_rows::<B>(B::float_mul(centred.clone(), centred));
+    // `a`, and the batch statistics the running estimates follow
+    let (a, batch) = match norm.instance_eps {
+        None => {
+            assert_eq!(b, 1, "batch norm over rows: {b} samples, not 1");
+            let a = B::float_mul(
+                B::float_reshape(gamma.clone(), per_channel.clone()),
+                inverse_sqrt::<B>(var.clone(), norm.eps),
+            );
+            let [mean, var] = [&mean, &var].map(|t| B::float_reshape(t.clone(), channels.clone()));
+            (a, (Some(mean), var))
+        }
+        Some(eps) => {
+            // after the instance norm each sample and channel has mean 0 and variance r = v s²
+            // (s = 1 / sqrt(v + eps)): r = 1 - eps s²
+            let s = inverse_sqrt::<B>(var.clone(), eps);
+            let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), eps.into());
+            let r = B::float_add_scalar(B::float_neg(one_minus_r), 1.0.into());
+            let batch_var = B::float_mean_dim(r, 0); // [1,1,1,C]
+            let gain = B::float_mul(
+                B::float_reshape(gamma.clone(), per_channel.clone()),
+                inverse_sqrt::<B>(batch_var.clone(), norm.eps),
+            );
+            (
+                B::float_mul(s, gain),
+                (None, B::float_reshape(batch_var, channels)),
+            )
+        }
+    };
+    let shift = B::float_sub(
+        B::float_reshape(beta, per_channel),
+        B::float_mul(mean.clone(), a.clone()),
+    );
+    let y = B::float_add(B::float_mul(x.clone(), a.clone()), shift.clone());
+    let [running_mean, running_var] =
+        norm.track::<B>([running_mean, running_var], batch, b * g * m);
+    Rows {
+        y,
+        saved: RowsSaved {
+            x,
+            mean,
+            var,
+            a,
+            b: shift,
+            gamma,
+            norm,
+        },
+        running_mean,
+        running_var,
+    }
+}
+
+/// The backward in burn's operations: with `x̂` the batch norm's normalised input (or the instance
+/// norm `z`), `dβ = Σ dy`, `dγ = σ⁻¹ Σ dy z` (`Σ dy x̂`) and `dx` as the module's doc says.
+fn rows_backward_composed<B: Backend>(
+    x: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    var: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+    dy: FloatTensor<B>,
+    norm: RowNorm,
+) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    assert_eq!(
+        norm.then,
+        Activation::Identity,
+        "a norm's burn operations take no activation"
+    );
+    let [b, g, m, c] = dims::<B, 4>(&x);
+    let entries = (g * m) as f64;
+    let gamma = B::float_reshape(gamma, Shape::new([1, 1, 1, c]));
+    let centred = B::float_sub(x, mean);
+    let mean_entries = |t| B::float_div_scalar(t, entries.into());
+    let (dx, d_gamma, d_beta) = match norm.instance_eps {
+        None => {
+            let inv_std = inverse_sqrt::<B>(var, norm.eps);
+            let normed = B::float_mul(centred, inv_std.clone());
+            let d_gamma = sum_rows::<B>(B::float_mul(dy.clone(), normed.clone()));
+            let d_beta = sum_rows::<B>(dy.clone());
+            let m1 = mean_entries(d_beta.clone());
+            let m2 = mean_entries(d_gamma.clone());
+            let inner = B::float_sub(B::float_sub(dy, m1), B::float_mul(normed, m2));
+            (
+                B::float_mul(inner, B::float_mul(gamma, inv_std)),
+                d_gamma,
+                d_beta,
+            )
+        }
+        Some(eps) => {
+            let s = inverse_sqrt::<B>(var, eps);
+            let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), eps.into());
+            let r = B::float_add_scalar(B::float_neg(one_minus_r.clone()), 1.0.into());
+            let sigma_inv = inverse_sqrt::<B>(B::float_mean_dim(r, 0), norm.eps);
+            let z = B::float_mul(centred, s.clone());
+            let s1 = sum_rows::<B>(dy.clone()); // entries m₁, [B,1,1,C]
+            let s2 = sum_rows::<B>(B::float_mul(dy.clone(), z.clone())); // entries m₂
+            let d_beta = B::float_sum_dim(s1.clone(), 0);
+            let d_gamma = B::float_sum_dim(B::float_mul(s2.clone(), sigma_inv.clone()), 0);
+            // k = σ⁻² mean_b m₂ = σ⁻¹ dγ / (B entries)
+            let k = B::float_mul_scalar(
+                B::float_mul(d_gamma.clone(), sigma_inv.clone()),
+                (1.0 / (b as f64 * entries)).into(),
+            );
+            let q = B::float_add(mean_entries(s2), B::float_mul(k, one_minus_r));
+            let scale = B::float_mul(s, B::float_mul(gamma, sigma_inv));
+            let inner = B::float_sub(B::float_sub(dy, mean_entries(s1)), B::float_mul(z, q));
+            (B::float_mul(inner, scale), d_gamma, d_beta)
+        }
+    };
+    let per_channel = Shape::new([c]);
+    (
+        dx,
+        B::float_reshape(d_gamma, per_channel.clone()),
+        B::float_reshape(d_beta, per_channel),
+    )
+}
+
+/// What a norm over rows keeps for its backward: its input (its normalised form is recomputed
+/// inside the backward's passes), the statistics, the factors before the activation and `γ`.
+#[derive(Debug, Clone)]
+struct RowsSaved<B: Backend> {
+    x: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    var: FloatTensor<B>,
+    a: FloatTensor<B>,
+    b: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+    norm: RowNorm,
+}
+
+impl<B: RowNormOps> Gradient<B> for RowsSaved<B> {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        let s = self;
+        let (dx, d_gamma, d_beta) =
+            B::row_norm_backward(s.x, s.mean, s.var, s.a, s.b, s.gamma, dy, s.norm);
+        [dx, d_gamma, d_beta]
+    }
+}
+
+/// Which axes a [`Standard`] norm normalises over, of `x: [B, C, L]` or `[G, M, C]`.
 #[derive(Debug, Clone, Copy)]
 enum Over {
-    /// The rows `G M` of `[G, M, C]`, per channel (batch norm, channels last).
-    Rows,
     /// Axes 0 and 2 of `[B, C, L]`, per channel of axis 1 (batch norm).
     Axis1,
     /// The channels of `[G, M, C]`, per row (layer norm).
@@ -147,15 +428,7 @@ impl Over {
     fn channel_axis(self) -> usize {
         match self {
             Over::Axis1 => 1,
-            Over::Rows | Over::Channels => 2,
-        }
-    }
-
-    /// The other two axes, inner first: the sums of the parameters' gradients run over them.
-    fn shared_axes(self) -> [usize; 2] {
-        match self {
-            Over::Axis1 => [2, 0],
-            Over::Rows | Over::Channels => [1, 0],
+            Over::Channels => 2,
         }
     }
 
@@ -166,26 +439,27 @@ impl Over {
         Shape::new(dims)
     }
 
-    /// The mean over the normalised axes: the shared ones in two levels, or the channels.
+    /// The mean over the normalised axes: `L` then `B`, or the channels.
     fn mean<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
         match self {
-            Over::Rows | Over::Axis1 => {
-                let [inner, outer] = self.shared_axes();
-                B::float_mean_dim(B::float_mean_dim(t, inner), outer)
-            }
+            Over::Axis1 => B::float_mean_dim(B::float_mean_dim(t, 2), 0),
             Over::Channels => B::float_mean_dim(t, 2),
         }
     }
 
-    /// The sum over the shared axes, in two levels.
+    /// The sum over the axes shared by a channel, `L` then `B` of `[B, C, L]`, `M` then `G` of
+    /// `[G, M, C]`.
     fn sum_shared<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
-        let [inner, outer] = self.shared_axes();
-        B::float_sum_dim(B::float_sum_dim(t, inner), outer)
+        let inner = match self {
+            Over::Axis1 => 2,
+            Over::Channels => 1,
+        };
+        B::float_sum_dim(B::float_sum_dim(t, inner), 0)
     }
 }
 
-/// A batch or layer norm's forward: its output, statistics (per channel, or `[G, M, 1]` per row),
-/// and what its backward needs.
+/// The batch norm over axis 1's or the layer norm's forward: its output, statistics (per channel,
+/// or `[G, M, 1]` per row), and what its backward needs.
 struct Standard<B: Backend> {
     y: FloatTensor<B>,
     mean: FloatTensor<B>,
@@ -193,7 +467,13 @@ struct Standard<B: Backend> {
     saved: StandardSaved<B>,
 }
 
-/// `x̂`, the variance (`σ⁻¹` is recomputed from it: [`InstanceBatchSaved`] says why) and `γ`.
+/// `x̂`, the variance and `γ`.
+///
+/// What is kept comes out of a reduction (or is a parameter): `σ⁻¹` is recomputed from the
+/// variance inside each element-wise pass. A small tensor kept from a pass over the rows is
+/// written there from every thread to the same few addresses (burn-cubecl-fusion 0.22 fuses its
+/// operations into the pass and writes a fused block's outputs at every element of the block), as
+/// are a pass's small outputs: a parameter's gradient comes out of a reduction too.
 #[derive(Debug, Clone)]
 struct StandardSaved<B: Backend> {
     over: Over,
@@ -204,21 +484,10 @@ struct StandardSaved<B: Backend> {
 }
 
 impl<B: Backend> Standard<B> {
-    /// A batch norm with the channels on `channel_axis` (1 or 2); its statistics `[C]`.
-    fn batch(
-        x: FloatTensor<B>,
-        gamma: FloatTensor<B>,
-        beta: FloatTensor<B>,
-        eps: f64,
-        channel_axis: usize,
-    ) -> Self {
-        let over = match channel_axis {
-            1 => Over::Axis1,
-            2 => Over::Rows,
-            _ => panic!("batch_norm: channels on axis {channel_axis}, not 1 or 2"),
-        };
-        let c = dims::<B, 3>(&x)[channel_axis];
-        let f = Self::new(over, x, gamma, beta, eps);
+    /// A batch norm of `[B, C, L]` with the channels on axis 1; its statistics `[C]`.
+    fn batch(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
+        let c = dims::<B, 3>(&x)[1];
+        let f = Self::new(Over::Axis1, x, gamma, beta, eps);
         let per_channel = |t| B::float_reshape(t, Shape::new([c]));
         Self {
             mean: per_channel(f.mean),
@@ -276,7 +545,7 @@ impl<B: Backend> Gradient<B> for StandardSaved<B> {
         let gamma = B::float_reshape(self.gamma, over.per_channel(c));
         let inv_std = inverse_sqrt::<B>(self.var, self.eps);
         let (g_out, m1, m2, scale) = match over {
-            Over::Rows | Over::Axis1 => {
+            Over::Axis1 => {
                 let scale = B::float_mul(gamma, inv_std);
                 let m1 = B::float_div_scalar(d_beta.clone(), shared.into());
                 let m2 = B::float_div_scalar(d_gamma.clone(), shared.into());
@@ -290,108 +559,6 @@ impl<B: Backend> Gradient<B> for StandardSaved<B> {
             }
         };
         let inner = B::float_sub(B::float_sub(g_out, m1), B::float_mul(self.normed, m2));
-        let per_channel = Shape::new([c]);
-        [
-            B::float_mul(inner, scale),
-            B::float_reshape(d_gamma, per_channel.clone()),
-            B::float_reshape(d_beta, per_channel),
-        ]
-    }
-}
-
-/// The batch norm of the instance norm's forward, and what its backward needs.
-struct InstanceBatch<B: Backend> {
-    y: FloatTensor<B>,
-    batch_var: FloatTensor<B>,
-    saved: InstanceBatchSaved<B>,
-}
-
-/// The instance norm `z [B, G, M, C]`, the instance variances `v` (`[B, 1, 1, C]`), the batch
-/// variance (`[1, 1, 1, C]`) and `γ`.
-///
-/// What is kept comes out of a reduction (or is a parameter): `s`, `σ⁻¹` and the other
-/// per-sample and per-channel factors are recomputed from it inside each element-wise pass. A
-/// small tensor kept from a pass over the rows is written there from every thread to the same
-/// few addresses (burn-cubecl-fusion 0.22 fuses its operations into the pass and writes a fused
-/// block's outputs at every element of the block), as are a pass's small outputs: a parameter's
-/// gradient comes out of a reduction too.
-#[derive(Debug, Clone)]
-struct InstanceBatchSaved<B: Backend> {
-    z: FloatTensor<B>,
-    v: FloatTensor<B>,
-    batch_var: FloatTensor<B>,
-    gamma: FloatTensor<B>,
-    eps: f64,
-    bn_eps: f64,
-}
-
-impl<B: Backend> InstanceBatch<B> {
-    fn new(
-        x: FloatTensor<B>,
-        gamma: FloatTensor<B>,
-        beta: FloatTensor<B>,
-        eps: f64,
-        bn_eps: f64,
-    ) -> Self {
-        let [_, _, _, c] = dims::<B, 4>(&x);
-        let per_channel = Shape::new([1, 1, 1, c]);
-        let mean = mean_rows::<B>(x.clone());
-        let centred = B::float_sub(x, mean);
-        let v = mean_rows::<B>(B::float_mul(centred.clone(), centred.clone()));
-        // s = 1 / sqrt(v + eps), computed apart in each pass that reads it (InstanceBatchSaved)
-        let s = || inverse_sqrt::<B>(v.clone(), eps);
-        // r = v / (v + eps) = 1 - eps s²
-        let one_minus_r = {
-            let s = s();
-            B::float_mul_scalar(B::float_mul(s.clone(), s), eps.into())
-        };
-        let r = B::float_add_scalar(B::float_neg(one_minus_r), 1.0.into());
-        let batch_var = B::float_mean_dim(r, 0); // [1,1,1,C]
-        let z = B::float_mul(centred, s());
-        let gain = B::float_mul(
-            B::float_reshape(gamma.clone(), per_channel.clone()),
-            inverse_sqrt::<B>(batch_var.clone(), bn_eps),
-        );
-        let y = B::float_add(
-            B::float_mul(z.clone(), gain),
-            B::float_reshape(beta, per_channel),
-        );
-        Self {
-            y,
-            batch_var: B::float_reshape(batch_var.clone(), Shape::new([c])),
-            saved: InstanceBatchSaved {
-                z,
-                v,
-                batch_var,
-                gamma,
-                eps,
-                bn_eps,
-            },
-        }
-    }
-}
-
-impl<B: Backend> Gradient<B> for InstanceBatchSaved<B> {
-    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
-        let [b, g, m, c] = dims::<B, 4>(&dy);
-        let entries = (g * m) as f64;
-        let s1 = sum_rows::<B>(dy.clone()); // entries m₁, [B,1,1,C]
-        let s2 = sum_rows::<B>(B::float_mul(dy.clone(), self.z.clone())); // entries m₂
-        let sigma_inv = inverse_sqrt::<B>(self.batch_var, self.bn_eps);
-        let d_beta = B::float_sum_dim(s1.clone(), 0);
-        let d_gamma = B::float_sum_dim(B::float_mul(s2.clone(), sigma_inv.clone()), 0);
-        // k = σ⁻² mean_b m₂ = σ⁻¹ dγ / (B entries)
-        let k = B::float_mul_scalar(
-            B::float_mul(d_gamma.clone(), sigma_inv.clone()),
-            (1.0 / (b as f64 * entries)).into(),
-        );
-        let s = inverse_sqrt::<B>(self.v, self.eps);
-        let one_minus_r = B::float_mul_scalar(B::float_mul(s.clone(), s.clone()), self.eps.into());
-        let mean = |t| B::float_div_scalar(t, entries.into());
-        let q = B::float_add(mean(s2), B::float_mul(k, one_minus_r));
-        let gamma = B::float_reshape(self.gamma, Shape::new([1, 1, 1, c]));
-        let scale = B::float_mul(s, B::float_mul(gamma, sigma_inv));
-        let inner = B::float_sub(B::float_sub(dy, mean(s1)), B::float_mul(self.z, q));
         let per_channel = Shape::new([c]);
         [
             B::float_mul(inner, scale),
@@ -440,17 +607,16 @@ fn tracked<B: Backend, C: CheckpointStrategy, S: Gradient<B>, T>(
     (y, stats)
 }
 
-impl<B: Backend, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
-    fn batch_norm(
+impl<B: RowNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
+    fn batch_norm_axis1(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
-        channel_axis: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (y, (mean, var)) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let f = Standard::<B>::batch(x, gamma, beta, eps, channel_axis);
-            (f.y, f.saved, (f.mean, f.var))
+            let f = Standard::<B>::batch(x, gamma, beta, eps);
+            (f.y, Saved::Standard(f.saved), (f.mean, f.var))
         });
         (y, constant::<B, C>(mean), constant::<B, C>(var))
     }
@@ -463,23 +629,52 @@ impl<B: Backend, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
     ) -> FloatTensor<Self> {
         tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
             let f = Standard::<B>::layer(x, gamma, beta, eps);
-            (f.y, f.saved, ())
+            (f.y, Saved::Standard(f.saved), ())
         })
         .0
     }
 
-    fn instance_batch_norm(
+    fn row_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        eps: f64,
-        bn_eps: f64,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let (y, batch_var) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let f = InstanceBatch::<B>::new(x, gamma, beta, eps, bn_eps);
-            (f.y, f.saved, f.batch_var)
+        running_mean: FloatTensor<Self>,
+        running_var: FloatTensor<Self>,
+        norm: RowNorm,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let running = [running_mean, running_var].map(|t| t.into_primitive());
+        let (y, [mean, var]) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
+            let [rm, rv] = running;
+            let (y, mean, var, a, b, rm, rv) =
+                B::row_norm(x.clone(), gamma.clone(), beta, rm, rv, norm);
+            let saved = RowsSaved {
+                x,
+                mean,
+                var,
+                a,
+                b,
+                gamma,
+                norm,
+            };
+            (y, Saved::Rows(saved), [rm, rv])
         });
-        (y, constant::<B, C>(batch_var))
+        (y, constant::<B, C>(mean), constant::<B, C>(var))
+    }
+}
+
+/// A norm's saved forward, of either kind.
+#[derive(Debug, Clone)]
+enum Saved<B: Backend> {
+    Standard(StandardSaved<B>),
+    Rows(RowsSaved<B>),
+}
+
+impl<B: RowNormOps> Gradient<B> for Saved<B> {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        match self {
+            Saved::Standard(s) => s.backward(dy),
+            Saved::Rows(s) => s.backward(dy),
+        }
     }
 }
 
