@@ -1120,3 +1120,44 @@ fn norms_over_lavapipe_match_the_cpu() {
         }
     }
 }
+
+/// The layer norm over lavapipe (its own kernels under fusion: a row's threads sum its channels
+/// together) against the flex backend's burn operations: the output and the gradients of the
+/// input and the parameters, for widths below, at and above the row's 32 threads and row counts
+/// that leave a cube part-filled and split into groups (300 = 15 x 20), on inputs whose mean is
+/// 50 times their spread.
+#[cfg(feature = "wgpu")]
+#[test]
+fn layer_norm_over_lavapipe_matches_the_cpu() {
+    use burn::module::Param;
+    use corrmoe_model::layers::LayerNorm;
+    let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu).autodiff();
+    for (b, n, c) in [(2, 150, 128), (3, 7, 5), (1, 97, 33), (1, 300, 70)] {
+        let xs: Vec<f32> = random(41, b * n * c).iter().map(|v| 50.0 + v).collect();
+        let (dy, gs, bs) = (random(42, b * n * c), random(43, c), random(44, c));
+        let run = |device: &Device| {
+            let tensor1 = |v: &[f32]| Tensor::<1>::from_floats(v, device);
+            let mut ln = LayerNorm::new(c, 1e-5, device);
+            ln.gamma = Param::from_tensor(tensor1(&gs) + 1.0);
+            ln.beta = Param::from_tensor(tensor1(&bs));
+            let x = tensor3(&xs, [b, c, n], device).swap_dims(1, 2); // strided
+            let x = x.require_grad();
+            let y = ln.forward(x.clone());
+            let grads = (y.clone() * tensor3(&dy, [b, n, c], device))
+                .sum()
+                .backward();
+            [
+                values(y),
+                values(x.grad(&grads).unwrap()),
+                values(ln.gamma.val().grad(&grads).unwrap()),
+                values(ln.beta.val().grad(&grads).unwrap()),
+            ]
+        };
+        let want = run(&Device::flex().autodiff());
+        let got = run(&gpu);
+        for (i, (got, want)) in got.iter().zip(&want).enumerate() {
+            let what = ["y", "dx", "dgamma", "dbeta"][i];
+            assert_close(&format!("[{b}, {n}, {c}]: {what}"), got, want, 2e-4);
+        }
+    }
+}

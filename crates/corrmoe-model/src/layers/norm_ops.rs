@@ -24,8 +24,8 @@
 //! their own in [`cube`]), with the activation that follows it and the update of its running
 //! estimates inside: composed of burn's operations a batch norm recorded 57 operations of a
 //! training step, the batch norm of the instance norm 76, and a GELU after either 16 more. The
-//! layer norm and the batch norm over axis 1 keep burn's operations, which fusion merges with
-//! their neighbours.
+//! layer norm is one operation each way there too ([`LayerNormOps`]; 44 composed). The batch norm
+//! over axis 1 keeps burn's operations, which fusion merges with their neighbours.
 
 use burn::backend::Dispatch;
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
@@ -106,7 +106,7 @@ pub trait NormOps: Backend {
         beta: FloatTensor<Self>,
         eps: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let f = Standard::<Self>::batch(x, gamma, beta, eps);
+        let f = Axis1::<Self>::new(x, gamma, beta, eps);
         (f.y, f.mean, f.var)
     }
 
@@ -118,7 +118,7 @@ pub trait NormOps: Backend {
         beta: FloatTensor<Self>,
         eps: f64,
     ) -> FloatTensor<Self> {
-        Standard::<Self>::layer(x, gamma, beta, eps).y
+        layer_composed::<Self>(x, gamma, beta, eps).0
     }
 
     /// `norm` of `x: [B, G, M, C]` (each sample's rows in `G` groups of `M`), `gamma`, `beta` and
@@ -414,57 +414,13 @@ impl<B: RowNormOps> Gradient<B> for RowsSaved<B> {
     }
 }
 
-/// Which axes a [`Standard`] norm normalises over, of `x: [B, C, L]` or `[G, M, C]`.
-#[derive(Debug, Clone, Copy)]
-enum Over {
-    /// Axes 0 and 2 of `[B, C, L]`, per channel of axis 1 (batch norm).
-    Axis1,
-    /// The channels of `[G, M, C]`, per row (layer norm).
-    Channels,
-}
-
-impl Over {
-    /// The axis of `gamma` and `beta`.
-    fn channel_axis(self) -> usize {
-        match self {
-            Over::Axis1 => 1,
-            Over::Channels => 2,
-        }
-    }
-
-    /// The shape of a per-channel tensor (`gamma`, a batch statistic) against `x`.
-    fn per_channel(self, c: usize) -> Shape {
-        let mut dims = [1; 3];
-        dims[self.channel_axis()] = c;
-        Shape::new(dims)
-    }
-
-    /// The mean over the normalised axes: `L` then `B`, or the channels.
-    fn mean<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
-        match self {
-            Over::Axis1 => B::float_mean_dim(B::float_mean_dim(t, 2), 0),
-            Over::Channels => B::float_mean_dim(t, 2),
-        }
-    }
-
-    /// The sum over the axes shared by a channel, `L` then `B` of `[B, C, L]`, `M` then `G` of
-    /// `[G, M, C]`.
-    fn sum_shared<B: Backend>(self, t: FloatTensor<B>) -> FloatTensor<B> {
-        let inner = match self {
-            Over::Axis1 => 2,
-            Over::Channels => 1,
-        };
-        B::float_sum_dim(B::float_sum_dim(t, inner), 0)
-    }
-}
-
-/// The batch norm over axis 1's or the layer norm's forward: its output, statistics (per channel,
-/// or `[G, M, 1]` per row), and what its backward needs.
-struct Standard<B: Backend> {
+/// The batch norm over axis 1's forward: its output, statistics `[C]`, and what its backward
+/// needs.
+struct Axis1<B: Backend> {
     y: FloatTensor<B>,
     mean: FloatTensor<B>,
     var: FloatTensor<B>,
-    saved: StandardSaved<B>,
+    saved: Axis1Saved<B>,
 }
 
 /// `x̂`, the variance and `γ`.
@@ -475,56 +431,37 @@ struct Standard<B: Backend> {
 /// operations into the pass and writes a fused block's outputs at every element of the block), as
 /// are a pass's small outputs: a parameter's gradient comes out of a reduction too.
 #[derive(Debug, Clone)]
-struct StandardSaved<B: Backend> {
-    over: Over,
+struct Axis1Saved<B: Backend> {
     normed: FloatTensor<B>,
     var: FloatTensor<B>,
     gamma: FloatTensor<B>,
     eps: f64,
 }
 
-impl<B: Backend> Standard<B> {
-    /// A batch norm of `[B, C, L]` with the channels on axis 1; its statistics `[C]`.
-    fn batch(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
+/// `[1, C, 1]`, a per-channel tensor against `x: [B, C, L]`.
+fn axis1(c: usize) -> Shape {
+    Shape::new([1, c, 1])
+}
+
+impl<B: Backend> Axis1<B> {
+    /// A batch norm of `x: [B, C, L]` with the channels on axis 1.
+    fn new(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
         let c = dims::<B, 3>(&x)[1];
-        let f = Self::new(Over::Axis1, x, gamma, beta, eps);
-        let per_channel = |t| B::float_reshape(t, Shape::new([c]));
-        Self {
-            mean: per_channel(f.mean),
-            var: per_channel(f.var),
-            ..f
-        }
-    }
-
-    fn layer(x: FloatTensor<B>, gamma: FloatTensor<B>, beta: FloatTensor<B>, eps: f64) -> Self {
-        Self::new(Over::Channels, x, gamma, beta, eps)
-    }
-
-    fn new(
-        over: Over,
-        x: FloatTensor<B>,
-        gamma: FloatTensor<B>,
-        beta: FloatTensor<B>,
-        eps: f64,
-    ) -> Self {
-        let c = dims::<B, 3>(&x)[over.channel_axis()];
-        let mean = over.mean::<B>(x.clone());
+        let mean_over = |t| B::float_mean_dim(B::float_mean_dim(t, 2), 0);
+        let mean = mean_over(x.clone());
         let centred = B::float_sub(x, mean.clone());
-        let var = over.mean::<B>(B::float_mul(centred.clone(), centred.clone()));
+        let var = mean_over(B::float_mul(centred.clone(), centred.clone()));
         let normed = B::float_mul(centred, inverse_sqrt::<B>(var.clone(), eps));
         let y = B::float_add(
-            B::float_mul(
-                normed.clone(),
-                B::float_reshape(gamma.clone(), over.per_channel(c)),
-            ),
-            B::float_reshape(beta, over.per_channel(c)),
+            B::float_mul(normed.clone(), B::float_reshape(gamma.clone(), axis1(c))),
+            B::float_reshape(beta, axis1(c)),
         );
+        let per_channel = |t| B::float_reshape(t, Shape::new([c]));
         Self {
             y,
-            mean,
-            var: var.clone(),
-            saved: StandardSaved {
-                over,
+            mean: per_channel(mean),
+            var: per_channel(var.clone()),
+            saved: Axis1Saved {
                 normed,
                 var,
                 gamma,
@@ -534,37 +471,131 @@ impl<B: Backend> Standard<B> {
     }
 }
 
-impl<B: Backend> Gradient<B> for StandardSaved<B> {
+impl<B: Backend> Gradient<B> for Axis1Saved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
-        let over = self.over;
-        let shape = dy.shape();
-        let c = shape[over.channel_axis()];
-        let shared = (shape.num_elements() / c) as f64;
-        let d_gamma = over.sum_shared::<B>(B::float_mul(dy.clone(), self.normed.clone()));
-        let d_beta = over.sum_shared::<B>(dy.clone());
-        let gamma = B::float_reshape(self.gamma, over.per_channel(c));
-        let inv_std = inverse_sqrt::<B>(self.var, self.eps);
-        let (g_out, m1, m2, scale) = match over {
-            Over::Axis1 => {
-                let scale = B::float_mul(gamma, inv_std);
-                let m1 = B::float_div_scalar(d_beta.clone(), shared.into());
-                let m2 = B::float_div_scalar(d_gamma.clone(), shared.into());
-                (dy, m1, m2, scale)
-            }
-            Over::Channels => {
-                let g_out = B::float_mul(dy, gamma);
-                let m1 = B::float_mean_dim(g_out.clone(), 2);
-                let m2 = B::float_mean_dim(B::float_mul(g_out.clone(), self.normed.clone()), 2);
-                (g_out, m1, m2, inv_std)
-            }
-        };
-        let inner = B::float_sub(B::float_sub(g_out, m1), B::float_mul(self.normed, m2));
+        let [b, c, l] = dims::<B, 3>(&dy);
+        let shared = (b * l) as f64;
+        let sum_shared = |t| B::float_sum_dim(B::float_sum_dim(t, 2), 0);
+        let d_gamma = sum_shared(B::float_mul(dy.clone(), self.normed.clone()));
+        let d_beta = sum_shared(dy.clone());
+        let scale = B::float_mul(
+            B::float_reshape(self.gamma, axis1(c)),
+            inverse_sqrt::<B>(self.var, self.eps),
+        );
+        let m1 = B::float_div_scalar(d_beta.clone(), shared.into());
+        let m2 = B::float_div_scalar(d_gamma.clone(), shared.into());
+        let inner = B::float_sub(B::float_sub(dy, m1), B::float_mul(self.normed, m2));
         let per_channel = Shape::new([c]);
         [
             B::float_mul(inner, scale),
             B::float_reshape(d_gamma, per_channel.clone()),
             B::float_reshape(d_beta, per_channel),
         ]
+    }
+}
+
+/// The layer norm in training, forward and backward, on the backends under autodiff: `x: [G, M,
+/// C]` (the rows in groups, for the parameters' gradients), `mean` and `rstd` (`1 / sqrt(var +
+/// eps)`) per row, `[G, M, 1]`.
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
+pub trait LayerNormOps: Backend {
+    /// `(y, mean, rstd)`.
+    #[fusion(meta = |x, _gamma, _beta, _eps| (x.clone(), row_spec(x), row_spec(x)))]
+    fn layer_norm_rows(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        layer_composed::<Self>(x, gamma, beta, eps)
+    }
+
+    /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`: with `g = γ dy`,
+    /// `dx = rstd (g - mean g - x̂ mean(g x̂))` over each row's channels.
+    #[fusion(meta = |_x, _mean, _rstd, gamma, dy| (dy.clone(), gamma.clone(), gamma.clone()))]
+    fn layer_norm_backward(
+        x: FloatTensor<Self>,
+        mean: FloatTensor<Self>,
+        rstd: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        layer_backward_composed::<Self>(x, mean, rstd, gamma, dy)
+    }
+}
+
+impl LayerNormOps for Flex {}
+
+/// A per-row statistic of `x: [G, M, C]`: `[G, M, 1]`.
+#[cfg(feature = "cube")]
+fn row_spec(
+    x: &burn::backend::fusion::custom::TensorSpec,
+) -> burn::backend::fusion::custom::TensorSpec {
+    let s = &x.shape;
+    burn::backend::fusion::custom::TensorSpec::new(Shape::new([s[0], s[1], 1]), x.dtype)
+}
+
+/// The layer norm's forward in burn's operations (the flex backend's).
+fn layer_composed<B: Backend>(
+    x: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+    beta: FloatTensor<B>,
+    eps: f64,
+) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let c = dims::<B, 3>(&x)[2];
+    let mean = B::float_mean_dim(x.clone(), 2);
+    let centred = B::float_sub(x, mean.clone());
+    let rstd = inverse_sqrt::<B>(
+        B::float_mean_dim(B::float_mul(centred.clone(), centred.clone()), 2),
+        eps,
+    );
+    let channels = Shape::new([1, 1, c]);
+    let y = B::float_add(
+        B::float_mul(
+            B::float_mul(centred, rstd.clone()),
+            B::float_reshape(gamma, channels.clone()),
+        ),
+        B::float_reshape(beta, channels),
+    );
+    (y, mean, rstd)
+}
+
+/// The layer norm's backward in burn's operations: `dβ = Σ dy`, `dγ = Σ dy x̂` over all rows (a
+/// group's, then the groups'), `dx` as [`LayerNormOps::layer_norm_backward`] says.
+fn layer_backward_composed<B: Backend>(
+    x: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    rstd: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+    dy: FloatTensor<B>,
+) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let c = dims::<B, 3>(&x)[2];
+    let normed = B::float_mul(B::float_sub(x, mean), rstd.clone());
+    let sum_rows =
+        |t| B::float_reshape(B::float_sum_dim(B::float_sum_dim(t, 1), 0), Shape::new([c]));
+    let d_gamma = sum_rows(B::float_mul(dy.clone(), normed.clone()));
+    let d_beta = sum_rows(dy.clone());
+    let g = B::float_mul(dy, B::float_reshape(gamma, Shape::new([1, 1, c])));
+    let m1 = B::float_mean_dim(g.clone(), 2);
+    let m2 = B::float_mean_dim(B::float_mul(g.clone(), normed.clone()), 2);
+    let inner = B::float_sub(B::float_sub(g, m1), B::float_mul(normed, m2));
+    (B::float_mul(inner, rstd), d_gamma, d_beta)
+}
+
+/// What the layer norm keeps for its backward: its input, its statistics per row and `γ`.
+#[derive(Debug, Clone)]
+struct LayerSaved<B: Backend> {
+    x: FloatTensor<B>,
+    mean: FloatTensor<B>,
+    rstd: FloatTensor<B>,
+    gamma: FloatTensor<B>,
+}
+
+impl<B: LayerNormOps> Gradient<B> for LayerSaved<B> {
+    fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        let (dx, d_gamma, d_beta) =
+            B::layer_norm_backward(self.x, self.mean, self.rstd, self.gamma, dy);
+        [dx, d_gamma, d_beta]
     }
 }
 
@@ -607,7 +638,7 @@ fn tracked<B: Backend, C: CheckpointStrategy, S: Gradient<B>, T>(
     (y, stats)
 }
 
-impl<B: RowNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
+impl<B: RowNormOps + LayerNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
     fn batch_norm_axis1(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -615,8 +646,8 @@ impl<B: RowNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
         eps: f64,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let (y, (mean, var)) = tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let f = Standard::<B>::batch(x, gamma, beta, eps);
-            (f.y, Saved::Standard(f.saved), (f.mean, f.var))
+            let f = Axis1::<B>::new(x, gamma, beta, eps);
+            (f.y, Saved::Axis1(f.saved), (f.mean, f.var))
         });
         (y, constant::<B, C>(mean), constant::<B, C>(var))
     }
@@ -628,8 +659,14 @@ impl<B: RowNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
         eps: f64,
     ) -> FloatTensor<Self> {
         tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let f = Standard::<B>::layer(x, gamma, beta, eps);
-            (f.y, Saved::Standard(f.saved), ())
+            let (y, mean, rstd) = B::layer_norm_rows(x.clone(), gamma.clone(), beta, eps);
+            let saved = LayerSaved {
+                x,
+                mean,
+                rstd,
+                gamma,
+            };
+            (y, Saved::Layer(saved), ())
         })
         .0
     }
@@ -665,14 +702,16 @@ impl<B: RowNormOps, C: CheckpointStrategy> NormOps for Autodiff<B, C> {
 /// A norm's saved forward, of either kind.
 #[derive(Debug, Clone)]
 enum Saved<B: Backend> {
-    Standard(StandardSaved<B>),
+    Axis1(Axis1Saved<B>),
+    Layer(LayerSaved<B>),
     Rows(RowsSaved<B>),
 }
 
-impl<B: RowNormOps> Gradient<B> for Saved<B> {
+impl<B: RowNormOps + LayerNormOps> Gradient<B> for Saved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
         match self {
-            Saved::Standard(s) => s.backward(dy),
+            Saved::Axis1(s) => s.backward(dy),
+            Saved::Layer(s) => s.backward(dy),
             Saved::Rows(s) => s.backward(dy),
         }
     }

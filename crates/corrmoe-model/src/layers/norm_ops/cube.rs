@@ -1,4 +1,5 @@
-//! The norms over rows on cubecl's tensors: four kernels forward and four backward.
+//! The norms on cubecl's tensors: for a norm over rows four kernels forward and four backward,
+//! for the layer norm two forward and four backward.
 //!
 //! `x: [B, G, M, C]` is read in place, one thread per sample, group and channel summing its `M`
 //! rows (threads of neighbouring channels read neighbouring addresses); one thread per sample and
@@ -8,6 +9,10 @@
 //! `a`, `b`, `p`, `q`, `r` per sample and channel (the module's doc has the closed forms). A group's
 //! sums are taken about its first row and the groups combined with Chan's formula, so a large
 //! mean costs no precision in the variance.
+//!
+//! The layer norm's statistics are per row: 32 threads share a row (neighbouring channels,
+//! neighbouring addresses), and its first thread adds up their sums from shared memory. Its
+//! parameters' gradients are summed over each group's rows, then over the groups.
 
 use burn::backend::TensorMetadata;
 use burn::backend::cubecl::dtype_to_storage_type;
@@ -16,10 +21,10 @@ use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl;
 use burn_cubecl::cubecl::prelude::*;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_dtype;
+use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
 
-use super::{Activation, RowNorm, RowNormOps, dims};
+use super::{Activation, LayerNormOps, RowNorm, RowNormOps, dims};
 
 /// `f(v)`.
 #[cube]
@@ -530,9 +535,11 @@ fn constants(norm: RowNorm, rows: usize) -> ConstantsLaunch {
     )
 }
 
-/// A new contiguous tensor of `shape` with `like`'s dtype on its device.
+/// A new contiguous tensor of `shape` with `like`'s dtype on its device: the kernels index their
+/// outputs as contiguous, and CUDA's default allocation pads rows whose width is not aligned
+/// (cubecl's pitched layout; over wgpu every tensor is contiguous).
 fn empty_like(like: &CubeTensor, shape: &[usize]) -> CubeTensor {
-    empty_device_dtype(
+    empty_device_contiguous_dtype(
         like.client.clone(),
         like.device.clone(),
         Shape::from(shape.to_vec()),
@@ -549,5 +556,302 @@ fn launch(
     let client = &like.client;
     let dim = CubeDim::new(client, units);
     let count = cubecl::calculate_cube_count_elemwise(client, units, dim);
+    kernel(client, count, dim, dtype_to_storage_type(like.dtype));
+}
+
+/// The layer norm's kernels over whole rows: `LANES` threads to a row, `ROWS` rows to a cube.
+const LANES: usize = 32;
+const ROWS: usize = 8;
+
+/// Each row's mean and `1 / sqrt(var + eps)`, `[R]`, of the rows of `x: [.., C]`: a row's `LANES`
+/// threads sum every `LANES`-th channel about the row's first entry (neighbouring threads read
+/// neighbouring addresses), and its first thread adds up their sums.
+#[cube(launch)]
+fn row_moments<F: Float>(
+    x: &Tensor<F>,
+    mean: &mut Tensor<F>,
+    rstd: &mut Tensor<F>,
+    eps: f32,
+    #[define(F)] _dtype: ElemType,
+) {
+    let c = x.shape(x.rank() - 1);
+    let lane = UNIT_POS_X as usize;
+    let slot = UNIT_POS_Y as usize * LANES;
+    let row = CUBE_POS * ROWS + UNIT_POS_Y as usize;
+    let mut sums = Shared::<[F]>::new_slice(LANES * ROWS);
+    let mut squares = Shared::<[F]>::new_slice(LANES * ROWS);
+    let mut t1 = F::new(0.0);
+    let mut t2 = F::new(0.0);
+    let mut shift = F::new(0.0);
+    if row < mean.len() {
+        shift = x[row * c];
+        for k in 0..c.div_ceil(LANES) {
+            let j = k * LANES + lane;
+            if j < c {
+                let d = x[row * c + j] - shift;
+                t1 += d;
+                t2 += d * d;
+            }
+        }
+    }
+    sums[slot + lane] = t1;
+    squares[slot + lane] = t2;
+    sync_cube();
+    if lane == 0 && row < mean.len() {
+        let mut s1 = F::new(0.0);
+        let mut s2 = F::new(0.0);
+        for l in 0..LANES {
+            s1 += sums[slot + l];
+            s2 += squares[slot + l];
+        }
+        let n = F::cast_from(c as u32);
+        let m = s1 / n;
+        mean[row] = shift + m;
+        rstd[row] = F::new(1.0) / F::sqrt((s2 - s1 * m) / n + F::cast_from(eps));
+    }
+}
+
+/// Each row's means over its channels of `g = γ dy` and `g x̂`, `[R]`, as [`row_moments`] sums.
+#[cube(launch)]
+fn row_gradient_moments<F: Float>(
+    x: &Tensor<F>,
+    dy: &Tensor<F>,
+    mean: &Tensor<F>,
+    rstd: &Tensor<F>,
+    gamma: &Tensor<F>,
+    m1: &mut Tensor<F>,
+    m2: &mut Tensor<F>,
+    #[define(F)] _dtype: ElemType,
+) {
+    let c = gamma.len();
+    let lane = UNIT_POS_X as usize;
+    let slot = UNIT_POS_Y as usize * LANES;
+    let row = CUBE_POS * ROWS + UNIT_POS_Y as usize;
+    let mut sums = Shared::<[F]>::new_slice(LANES * ROWS);
+    let mut products = Shared::<[F]>::new_slice(LANES * ROWS);
+    let mut t1 = F::new(0.0);
+    let mut t2 = F::new(0.0);
+    if row < mean.len() {
+        let (mu, s) = (mean[row], rstd[row]);
+        for k in 0..c.div_ceil(LANES) {
+            let j = k * LANES + lane;
+            if j < c {
+                let g = gamma[j] * dy[row * c + j];
+                t1 += g;
+                t2 += g * (x[row * c + j] - mu) * s;
+            }
+        }
+    }
+    sums[slot + lane] = t1;
+    products[slot + lane] = t2;
+    sync_cube();
+    if lane == 0 && row < mean.len() {
+        let mut s1 = F::new(0.0);
+        let mut s2 = F::new(0.0);
+        for l in 0..LANES {
+            s1 += sums[slot + l];
+            s2 += products[slot + l];
+        }
+        let n = F::cast_from(c as u32);
+        m1[row] = s1 / n;
+        m2[row] = s2 / n;
+    }
+}
+
+/// `out = γ x̂ + β`, `x̂ = (x - mean) rstd` per row.
+#[cube(launch)]
+fn layer_scale_shift<F: Float>(
+    x: &Tensor<F>,
+    mean: &Tensor<F>,
+    rstd: &Tensor<F>,
+    gamma: &Tensor<F>,
+    beta: &Tensor<F>,
+    out: &mut Tensor<F>,
+    #[define(F)] _dtype: ElemType,
+) {
+    if ABSOLUTE_POS >= out.len() {
+        terminate!();
+    }
+    let c = gamma.len();
+    let (row, ch) = (ABSOLUTE_POS / c, ABSOLUTE_POS % c);
+    out[ABSOLUTE_POS] = (x[ABSOLUTE_POS] - mean[row]) * rstd[row] * gamma[ch] + beta[ch];
+}
+
+/// `out = rstd (γ dy - m1 - x̂ m2)` per row.
+#[cube(launch)]
+fn layer_gradient_of_x<F: Float>(
+    x: &Tensor<F>,
+    dy: &Tensor<F>,
+    mean: &Tensor<F>,
+    rstd: &Tensor<F>,
+    gamma: &Tensor<F>,
+    m1: &Tensor<F>,
+    m2: &Tensor<F>,
+    out: &mut Tensor<F>,
+    #[define(F)] _dtype: ElemType,
+) {
+    if ABSOLUTE_POS >= out.len() {
+        terminate!();
+    }
+    let c = gamma.len();
+    let (row, ch) = (ABSOLUTE_POS / c, ABSOLUTE_POS % c);
+    let s = rstd[row];
+    let normed = (x[ABSOLUTE_POS] - mean[row]) * s;
+    out[ABSOLUTE_POS] = s * (gamma[ch] * dy[ABSOLUTE_POS] - m1[row] - normed * m2[row]);
+}
+
+/// Each group's `Σ dy x̂` and `Σ dy`, `[1, G, C]`, of `x, dy: [G, M, C]`, one thread per group and
+/// channel.
+#[cube(launch)]
+fn group_parameter_sums<F: Float>(
+    x: &Tensor<F>,
+    dy: &Tensor<F>,
+    mean: &Tensor<F>,
+    rstd: &Tensor<F>,
+    d_gamma: &mut Tensor<F>,
+    d_beta: &mut Tensor<F>,
+    #[define(F)] _dtype: ElemType,
+) {
+    if ABSOLUTE_POS >= d_gamma.len() {
+        terminate!();
+    }
+    let (rows, c) = (x.shape(1), x.shape(2));
+    let first = (ABSOLUTE_POS / c) * rows;
+    let ch = ABSOLUTE_POS % c;
+    let mut t1 = F::new(0.0);
+    let mut t2 = F::new(0.0);
+    for i in 0..rows {
+        let row = first + i;
+        let g = dy[row * c + ch];
+        t1 += g * (x[row * c + ch] - mean[row]) * rstd[row];
+        t2 += g;
+    }
+    d_gamma[ABSOLUTE_POS] = t1;
+    d_beta[ABSOLUTE_POS] = t2;
+}
+
+impl LayerNormOps for CubeBackend {
+    fn layer_norm_rows(
+        x: CubeTensor,
+        gamma: CubeTensor,
+        beta: CubeTensor,
+        eps: f64,
+    ) -> (CubeTensor, CubeTensor, CubeTensor) {
+        let [x, gamma, beta] = [x, gamma, beta].map(into_contiguous);
+        let [g, m, c] = dims::<Self, 3>(&x);
+        let (mean, rstd) = (empty_like(&x, &[g, m, 1]), empty_like(&x, &[g, m, 1]));
+        launch_rows(&x, g * m, |client, count, dim, dtype| {
+            row_moments::launch(
+                client,
+                count,
+                dim,
+                x.clone().into_tensor_arg(),
+                mean.clone().into_tensor_arg(),
+                rstd.clone().into_tensor_arg(),
+                eps as f32,
+                dtype,
+            )
+        });
+        let y = empty_like(&x, &[g, m, c]);
+        launch(&x, g * m * c, |client, count, dim, dtype| {
+            layer_scale_shift::launch(
+                client,
+                count,
+                dim,
+                x.clone().into_tensor_arg(),
+                mean.clone().into_tensor_arg(),
+                rstd.clone().into_tensor_arg(),
+                gamma.into_tensor_arg(),
+                beta.into_tensor_arg(),
+                y.clone().into_tensor_arg(),
+                dtype,
+            )
+        });
+        (y, mean, rstd)
+    }
+
+    fn layer_norm_backward(
+        x: CubeTensor,
+        mean: CubeTensor,
+        rstd: CubeTensor,
+        gamma: CubeTensor,
+        dy: CubeTensor,
+    ) -> (CubeTensor, CubeTensor, CubeTensor) {
+        let [x, dy, gamma] = [x, dy, gamma].map(into_contiguous);
+        let [g, m, c] = dims::<Self, 3>(&x);
+        let (m1, m2) = (empty_like(&x, &[g, m, 1]), empty_like(&x, &[g, m, 1]));
+        launch_rows(&x, g * m, |client, count, dim, dtype| {
+            row_gradient_moments::launch(
+                client,
+                count,
+                dim,
+                x.clone().into_tensor_arg(),
+                dy.clone().into_tensor_arg(),
+                mean.clone().into_tensor_arg(),
+                rstd.clone().into_tensor_arg(),
+                gamma.clone().into_tensor_arg(),
+                m1.clone().into_tensor_arg(),
+                m2.clone().into_tensor_arg(),
+                dtype,
+            )
+        });
+        let dx = empty_like(&x, &[g, m, c]);
+        launch(&x, g * m * c, |client, count, dim, dtype| {
+            layer_gradient_of_x::launch(
+                client,
+                count,
+                dim,
+                x.clone().into_tensor_arg(),
+                dy.clone().into_tensor_arg(),
+                mean.clone().into_tensor_arg(),
+                rstd.clone().into_tensor_arg(),
+                gamma.into_tensor_arg(),
+                m1.into_tensor_arg(),
+                m2.into_tensor_arg(),
+                dx.clone().into_tensor_arg(),
+                dtype,
+            )
+        });
+        let (group_dg, group_db) = (empty_like(&x, &[1, g, c]), empty_like(&x, &[1, g, c]));
+        launch(&x, g * c, |client, count, dim, dtype| {
+            group_parameter_sums::launch(
+                client,
+                count,
+                dim,
+                x.clone().into_tensor_arg(),
+                dy.into_tensor_arg(),
+                mean.into_tensor_arg(),
+                rstd.into_tensor_arg(),
+                group_dg.clone().into_tensor_arg(),
+                group_db.clone().into_tensor_arg(),
+                dtype,
+            )
+        });
+        let (d_gamma, d_beta) = (empty_like(&x, &[c]), empty_like(&x, &[c]));
+        launch(&x, c, |client, count, dim, dtype| {
+            sample_sums::launch(
+                client,
+                count,
+                dim,
+                group_dg.into_tensor_arg(),
+                group_db.into_tensor_arg(),
+                d_gamma.clone().into_tensor_arg(),
+                d_beta.clone().into_tensor_arg(),
+                dtype,
+            )
+        });
+        (dx, d_gamma, d_beta)
+    }
+}
+
+/// Launches a kernel over `rows` whole rows ([`LANES`] threads each, [`ROWS`] to a cube).
+fn launch_rows(
+    like: &CubeTensor,
+    rows: usize,
+    kernel: impl FnOnce(&cubecl::client::Client, CubeCount, CubeDim, ElemType),
+) {
+    let client = &like.client;
+    let dim = CubeDim::new_2d(LANES as u32, ROWS as u32);
+    let count = cubecl::calculate_cube_count_elemwise(client, rows * LANES, dim);
     kernel(client, count, dim, dtype_to_storage_type(like.dtype));
 }
