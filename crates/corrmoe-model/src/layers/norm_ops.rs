@@ -188,10 +188,10 @@ pub trait RowNormOps: Backend {
     /// `(y, mean, var, a, b, running_mean, running_var)`.
     #[fusion(meta = |x, gamma, _beta, _rm, _rv, _norm| (
         x.clone(),
-        stats_spec(x),
-        stats_spec(x),
-        stats_spec(x),
-        stats_spec(x),
+        reduced_spec(x, &[1, 2]),
+        reduced_spec(x, &[1, 2]),
+        reduced_spec(x, &[1, 2]),
+        reduced_spec(x, &[1, 2]),
         gamma.clone(),
         gamma.clone(),
     ))]
@@ -240,13 +240,18 @@ pub trait RowNormOps: Backend {
 
 impl RowNormOps for Flex {}
 
-/// A per-sample statistic of `x: [B, G, M, C]`: `[B, 1, 1, C]`.
+/// A statistic of `x` as a fusion operation's output: `x` reduced over `axes` (kept as size 1), as
+/// `[B, 1, 1, C]` per sample of `[B, G, M, C]` or `[G, M, 1]` per row of `[G, M, C]`.
 #[cfg(feature = "cube")]
-fn stats_spec(
+fn reduced_spec(
     x: &burn::backend::fusion::custom::TensorSpec,
+    axes: &[usize],
 ) -> burn::backend::fusion::custom::TensorSpec {
-    let s = &x.shape;
-    burn::backend::fusion::custom::TensorSpec::new(Shape::new([s[0], 1, 1, s[3]]), x.dtype)
+    let mut dims = x.shape.clone();
+    for &axis in axes {
+        dims[axis] = 1;
+    }
+    burn::backend::fusion::custom::TensorSpec::new(dims, x.dtype)
 }
 
 /// A norm over rows' forward: its output, what its backward keeps, the updated running estimates.
@@ -500,7 +505,11 @@ impl<B: Backend> Gradient<B> for Axis1Saved<B> {
 #[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
 pub trait LayerNormOps: Backend {
     /// `(y, mean, rstd)`.
-    #[fusion(meta = |x, _gamma, _beta, _eps| (x.clone(), row_spec(x), row_spec(x)))]
+    #[fusion(meta = |x, _gamma, _beta, _eps| (
+        x.clone(),
+        reduced_spec(x, &[2]),
+        reduced_spec(x, &[2]),
+    ))]
     fn layer_norm_rows(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -525,15 +534,6 @@ pub trait LayerNormOps: Backend {
 }
 
 impl LayerNormOps for Flex {}
-
-/// A per-row statistic of `x: [G, M, C]`: `[G, M, 1]`.
-#[cfg(feature = "cube")]
-fn row_spec(
-    x: &burn::backend::fusion::custom::TensorSpec,
-) -> burn::backend::fusion::custom::TensorSpec {
-    let s = &x.shape;
-    burn::backend::fusion::custom::TensorSpec::new(Shape::new([s[0], s[1], 1]), x.dtype)
-}
 
 /// The layer norm's forward in burn's operations (the flex backend's).
 fn layer_composed<B: Backend>(
