@@ -785,6 +785,32 @@ fn gelu_is_the_exact_form_with_its_derivative() {
     println!("gelu: worst relative error {worst_y:e}, derivative's absolute error {worst_dx:e}");
 }
 
+/// The cubecl backends' GELU (kernels of its own, forward and backward) against the CPU kernel,
+/// through a transposed (strided) input; absolute errors, since `1 + erf` leaves the left tail no
+/// relative precision in f32.
+#[cfg(feature = "wgpu")]
+#[test]
+fn gelu_over_lavapipe_matches_the_cpu_kernel() {
+    let (rows, cols) = (200, 121);
+    let xs: Vec<f32> = (0..rows * cols)
+        .map(|i| -12.0 + 24.0 * i as f32 / (rows * cols - 1) as f32)
+        .collect();
+    let dy = random(9, rows * cols);
+    let run = |device: Device| {
+        let device = device.autodiff();
+        let x = tensor2(&xs, [cols, rows], &device).require_grad();
+        let y = gelu(x.clone().transpose());
+        let grads = (y.clone() * tensor2(&dy, [rows, cols], &device))
+            .sum()
+            .backward();
+        (values(y.transpose()), values(x.grad(&grads).unwrap()))
+    };
+    let (want_y, want_dx) = run(Device::flex());
+    let (y, dx) = run(Device::wgpu(burn::tensor::DeviceKind::Cpu));
+    assert_close("gelu", &y, &want_y, 1e-6);
+    assert_close("gelu'", &dx, &want_dx, 1e-6);
+}
+
 #[test]
 fn rows_in_groups_give_the_same_norms_linear_maps_and_gradients() {
     // The GPU backends' two-level form (`corrmoe_model::rows`) against the CPU's one group:
@@ -1001,19 +1027,32 @@ fn flow_attention_kernel_matches_its_operations() {
     }
 }
 
-/// The cubecl backends' path (the tokens' sums in groups) against the CPU kernel.
+/// The cubecl backends' operation (its kernels, the tokens' sums in groups, the last one short)
+/// against the CPU kernel, on contiguous inputs and on views of wider rows.
 #[cfg(feature = "wgpu")]
 #[test]
 fn flow_attention_over_lavapipe_matches_the_cpu_kernel() {
     let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu);
+    let core = |q, k, v, h| attend(q, k, v, h, 1e-6);
+    let strided = |q, k, v, h| {
+        let view = |t: Tensor<3>| {
+            let [b, n, d] = t.dims();
+            Tensor::cat(vec![t.clone(), t], 2).slice([0..b, 0..n, 0..d])
+        };
+        attend(view(q), view(k), view(v), h, 1e-6)
+    };
     for case in [(2, 37, 12, 3, 1.0), (2, 300, 64, 4, 3.0)] {
-        let core = |q, k, v, h| attend(q, k, v, h, 1e-6);
         let want = attention_and_gradients(&Device::flex(), case, &core);
-        assert_attention_close(
-            &format!("{case:?}"),
-            &attention_and_gradients(&gpu, case, &core),
-            &want,
-        );
+        for (inputs, on_gpu) in [
+            ("contiguous", &core as &dyn Fn(_, _, _, _) -> _),
+            ("strided", &strided),
+        ] {
+            assert_attention_close(
+                &format!("{case:?}, {inputs}"),
+                &attention_and_gradients(&gpu, case, on_gpu),
+                &want,
+            );
+        }
     }
 }
 

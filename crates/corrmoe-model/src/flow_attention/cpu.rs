@@ -9,41 +9,13 @@
 //! [`crate::flow_attention::attend`] holds the same formulas in burn's operations (the cubecl
 //! path), and the tests compare the two.
 
-use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
-use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
-use burn::backend::{Autodiff, Backend, Flex, backend_extension, tensor::FloatTensor};
 use burn::tensor::{Shape, TensorData};
 use rayon::prelude::*;
 
+use super::{FlowBackward, FlowOps};
 use crate::kernels::affine::{View, column_sums, product};
-
-/// The core of flow attention on `q, k, v: [B, N, D]` (the projections, before the sigmoid
-/// kernels) with `heads` heads: `[B, N, D]`, before the output projection.
-#[backend_extension(Flex, Autodiff)]
-pub trait FlowOps: Backend {
-    fn flow_attend(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
-        heads: usize,
-        eps: f32,
-    ) -> FloatTensor<Self>;
-}
-
-/// The backward, on the backends under autodiff that have the kernel.
-pub trait FlowBackward: Backend {
-    /// The gradients of `q`, `k` and `v` for the output gradient `grad`.
-    fn flow_attend_backward(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        heads: usize,
-        eps: f32,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-}
 
 impl FlowOps for Flex {
     fn flow_attend(
@@ -82,49 +54,6 @@ impl FlowBackward for Flex {
         });
         let gradient = |i: usize| layout.scatter(per_head.iter().map(|grads| grads[i].as_slice()));
         (gradient(0), gradient(1), gradient(2))
-    }
-}
-
-impl<B: Backend + FlowOps + FlowBackward, C: CheckpointStrategy> FlowOps for Autodiff<B, C> {
-    fn flow_attend(
-        q: FloatTensor<Self>,
-        k: FloatTensor<Self>,
-        v: FloatTensor<Self>,
-        heads: usize,
-        eps: f32,
-    ) -> FloatTensor<Self> {
-        #[derive(Debug)]
-        struct Attend;
-
-        impl<B: Backend + FlowBackward> Backward<B, 3> for Attend {
-            type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, usize, f32);
-
-            fn backward(
-                self,
-                ops: Ops<Self::State, 3>,
-                grads: &mut Gradients,
-                _: &mut Checkpointer,
-            ) {
-                let grad = grads.consume::<B>(&ops.node);
-                let (q, k, v, heads, eps) = ops.state;
-                let (dq, dk, dv) = B::flow_attend_backward(q, k, v, grad, heads, eps);
-                for (node, d) in ops.parents.into_iter().zip([dq, dk, dv]) {
-                    if let Some(node) = node {
-                        grads.register::<B>(node.id, d);
-                    }
-                }
-            }
-        }
-
-        let prep = Attend.prepare::<C>([q.node(), k.node(), v.node()]);
-        let (q, k, v) = (q.into_primitive(), k.into_primitive(), v.into_primitive());
-        match prep.compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(
-                (q.clone(), k.clone(), v.clone(), heads, eps),
-                B::flow_attend(q, k, v, heads, eps),
-            ),
-            OpsKind::UnTracked(prep) => prep.finish(B::flow_attend(q, k, v, heads, eps)),
-        }
     }
 }
 

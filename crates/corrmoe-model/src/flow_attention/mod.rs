@@ -1,9 +1,19 @@
 //! Flowformer's linear-complexity flow attention (spec 2.7): sigmoid kernels, flow conservation,
 //! source competition and sink allocation; no `N x N` matrix.
+//!
+//! Its core (after the projections) is one operation forward and one backward with kernels of its
+//! own: on the CPU ([`cpu`]) and on the cubecl backends (`cube`), where composed of burn's
+//! operations ([`attend_in_ops`]) a Bi-Fusion layer's attention recorded some 280 operations of a
+//! training step, which burn-fusion's server takes in one by one.
 
 pub mod cpu;
+#[cfg(feature = "cube")]
+mod cube;
 
-use burn::backend::Dispatch;
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::{Autodiff, Backend, Dispatch, backend_extension, tensor::FloatTensor};
 use burn::module::Module;
 use burn::nn::Linear;
 use burn::prelude::*;
@@ -13,7 +23,6 @@ use burn::tensor::activation::sigmoid;
 use crate::kernels::affine::apply;
 use crate::layers::linear;
 use crate::rows;
-use cpu::FlowOps;
 
 #[derive(Module, Debug)]
 pub struct FlowAttention {
@@ -48,10 +57,10 @@ impl FlowAttention {
 }
 
 /// The attention between the projections `q, k, v: [B, N, D]` split into `heads` heads:
-/// `[B, N, D]`, before the output projection. On flex f32 tensors one CPU kernel ([`cpu`]),
-/// elsewhere [`attend_in_ops`].
+/// `[B, N, D]`, before the output projection: [`FlowOps`] (the CPU kernel takes f32 tensors only;
+/// other dtypes there take [`attend_in_ops`]).
 pub fn attend(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, eps: f64) -> Tensor<3> {
-    if q.dtype() != DType::F32 || q.device().without_autodiff() != Device::flex() {
+    if q.dtype() != DType::F32 && q.device().without_autodiff() == Device::flex() {
         return attend_in_ops(q, k, v, heads, eps);
     }
     Tensor::from_dispatch(<Dispatch as FlowOps>::flow_attend(
@@ -63,8 +72,7 @@ pub fn attend(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize, eps: f64) 
     ))
 }
 
-/// [`attend`] in burn's operations: what the cubecl backends run (their fusion merges the
-/// element-wise passes), and the CPU kernel's reference. The sums over the tokens are taken in
+/// [`attend`] in burn's operations: the kernels' reference. The sums over the tokens are taken in
 /// [`rows::groups`] of them ([`attend_in_groups`]).
 pub fn attend_in_ops(
     q: Tensor<3>,
@@ -117,4 +125,81 @@ pub fn attend_in_groups(
     let kv = tokens(k).swap_dims(2, 3).matmul(tokens(v * comp)); // [B,H,dh,dh]
     let y = tokens(q * sink_in).matmul(kv) * tokens(alloc); // [B,H,N,dh]
     y.swap_dims(1, 2).reshape([b, n, d])
+}
+
+/// The core of flow attention on `q, k, v: [B, N, D]` (the projections, before the sigmoid
+/// kernels) with `heads` heads: `[B, N, D]`, before the output projection.
+#[backend_extension(
+    Flex,
+    Cube: cfg(feature = "cube"),
+    Fusion: cfg(feature = "cube"),
+    Autodiff
+)]
+pub trait FlowOps: Backend {
+    #[fusion(dtype = q, shape = q)]
+    fn flow_attend(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> FloatTensor<Self>;
+}
+
+/// The backward, on the backends under autodiff.
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
+pub trait FlowBackward: Backend {
+    /// The gradients of `q`, `k` and `v` for the output gradient `grad`.
+    #[fusion(meta = |q, k, v, _grad, _heads, _eps| (q.clone(), k.clone(), v.clone()))]
+    fn flow_attend_backward(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+}
+
+impl<B: Backend + FlowOps + FlowBackward, C: CheckpointStrategy> FlowOps for Autodiff<B, C> {
+    fn flow_attend(
+        q: FloatTensor<Self>,
+        k: FloatTensor<Self>,
+        v: FloatTensor<Self>,
+        heads: usize,
+        eps: f32,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct Attend;
+
+        impl<B: Backend + FlowBackward> Backward<B, 3> for Attend {
+            type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, usize, f32);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 3>,
+                grads: &mut Gradients,
+                _: &mut Checkpointer,
+            ) {
+                let grad = grads.consume::<B>(&ops.node);
+                let (q, k, v, heads, eps) = ops.state;
+                let (dq, dk, dv) = B::flow_attend_backward(q, k, v, grad, heads, eps);
+                for (node, d) in ops.parents.into_iter().zip([dq, dk, dv]) {
+                    if let Some(node) = node {
+                        grads.register::<B>(node.id, d);
+                    }
+                }
+            }
+        }
+
+        let prep = Attend.prepare::<C>([q.node(), k.node(), v.node()]);
+        let (q, k, v) = (q.into_primitive(), k.into_primitive(), v.into_primitive());
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(
+                (q.clone(), k.clone(), v.clone(), heads, eps),
+                B::flow_attend(q, k, v, heads, eps),
+            ),
+            OpsKind::UnTracked(prep) => prep.finish(B::flow_attend(q, k, v, heads, eps)),
+        }
+    }
 }

@@ -3,10 +3,11 @@
 //! burn-flex evaluates GELU and its derivative one element at a time on one thread through libm's
 //! scalar `erff`. On the flex backend [`gelu`] runs instead a branch-free form that the compiler
 //! vectorises, split over rayon's threads (the CPU training step became 13-32 % faster:
-//! docs/performance.md). The cubecl backends keep burn's GELU forward, which their fusion merges
-//! with its neighbours, but not burn's backward: burn 0.22's `gelu_backward` differentiates the
-//! tanh approximation, not the erf form it evaluates; here the GPU backward is `g (Φ(x) + x φ(x))`
-//! in eleven element-wise operations (burn's takes fifteen).
+//! docs/performance.md). On the cubecl backends it is one fusion operation forward and one
+//! backward, with kernels of their own (`cube`): burn's GELU recorded 5 operations of a training
+//! step and its backward composed of burn's 11 (burn 0.22's own `gelu_backward` differentiates
+//! the tanh approximation, not the erf form it evaluates), and burn-fusion's server takes in
+//! every operation one by one. The backward is `g (Φ(x) + x φ(x))`.
 //!
 //! `Φ` comes from `erfc` (Numerical Recipes' Chebyshev fit, relative error below 1.2e-7 at every
 //! argument), so the left tail keeps its relative precision where `1 + erf` cancels to zero.
@@ -19,8 +20,8 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension, tensor
 use burn::tensor::{DType, Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-/// GELU in its exact (erf) form, as PyTorch's default: the flex kernel below on the CPU (f32),
-/// burn's operations elsewhere.
+/// GELU in its exact (erf) form, as PyTorch's default: [`GeluOps`] (the CPU kernel takes f32
+/// tensors only; other dtypes there take burn's GELU).
 pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if x.dtype() != DType::F32 && x.device().without_autodiff() == Device::flex() {
         return burn::tensor::activation::gelu(x);
@@ -28,52 +29,47 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as GeluOps>::gelu_exact(x.into_dispatch()))
 }
 
-/// The operation and its derivative: kernels of their own on the CPU, burn's operations on the
-/// cubecl backends.
-#[backend_extension(Flex, Cube: cfg(any(feature = "cuda", feature = "wgpu")), Autodiff)]
+/// The operation, with kernels of its own.
+#[backend_extension(
+    Flex,
+    Cube: cfg(feature = "cube"),
+    Fusion: cfg(feature = "cube"),
+    Autodiff
+)]
 pub trait GeluOps: Backend {
-    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        Self::gelu(x)
-    }
-
-    /// `grad * d/dx gelu(x)`: [`derivative_in_ops`] unless the backend has a kernel.
-    fn gelu_exact_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        derivative_in_ops::<Self>(x, grad)
-    }
+    #[fusion(dtype = x, shape = x)]
+    fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
-/// `grad (Φ(x) + x φ(x))` in burn's operations, with `Φ(x) = (1 + erf(x / √2)) / 2` and
-/// `φ(x) = exp(-x² / 2) / √(2π)`.
-fn derivative_in_ops<B: Backend>(x: FloatTensor<B>, grad: FloatTensor<B>) -> FloatTensor<B> {
-    use std::f64::consts::{PI, SQRT_2};
-    let erf = B::float_erf(B::float_div_scalar(x.clone(), SQRT_2.into()));
-    let cdf = B::float_mul_scalar(B::float_add_scalar(erf, 1.0.into()), 0.5.into());
-    let square = B::float_mul(x.clone(), x.clone());
-    let exp = B::float_exp(B::float_mul_scalar(square, (-0.5).into()));
-    let pdf = B::float_mul_scalar(exp, (1.0 / (2.0 * PI).sqrt()).into());
-    let derivative = B::float_add(cdf, B::float_mul(x, pdf));
-    B::float_mul(derivative, grad)
+/// Its derivative, on the backends under autodiff.
+#[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
+pub trait GeluBackward: Backend {
+    /// `grad * d/dx gelu(x)`.
+    #[fusion(dtype = grad, shape = grad)]
+    fn gelu_exact_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
-#[cfg(any(feature = "cuda", feature = "wgpu"))]
-impl GeluOps for burn::backend::Cube {}
+#[cfg(feature = "cube")]
+mod cube;
 
 impl GeluOps for Flex {
     fn gelu_exact(x: FlexTensor) -> FlexTensor {
         map_f32(&[x], |out, [xs]| kernel::forward(out, xs))
     }
+}
 
+impl GeluBackward for Flex {
     fn gelu_exact_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
         map_f32(&[x, grad], |out, [xs, gs]| kernel::backward(out, xs, gs))
     }
 }
 
-impl<B: Backend + GeluOps, C: CheckpointStrategy> GeluOps for Autodiff<B, C> {
+impl<B: Backend + GeluOps + GeluBackward, C: CheckpointStrategy> GeluOps for Autodiff<B, C> {
     fn gelu_exact(x: FloatTensor<Self>) -> FloatTensor<Self> {
         #[derive(Debug)]
         struct GeluExact;
 
-        impl<B: Backend + GeluOps> Backward<B, 1> for GeluExact {
+        impl<B: Backend + GeluBackward> Backward<B, 1> for GeluExact {
             type State = FloatTensor<B>;
 
             fn backward(
@@ -250,24 +246,6 @@ mod kernel {
 #[cfg(test)]
 mod tests {
     use super::kernel::{backward_in, forward_in};
-    use super::*;
-
-    /// The derivative the GPU backends compute in burn's operations, against the CPU kernel's.
-    #[test]
-    fn the_derivative_in_operations_equals_the_kernels() {
-        let xs: Vec<f32> = (0..4_001).map(|i| -8.0 + i as f32 * 4e-3).collect();
-        let gs: Vec<f32> = xs.iter().map(|x| 0.7 - 0.2 * x).collect();
-        let tensor = |v: &[f32]| FlexTensor::from_data(TensorData::new(v.to_vec(), [v.len()]));
-        let read = |t: FlexTensor| t.as_slice::<f32>().expect("f32").to_vec();
-        let in_ops = read(derivative_in_ops::<Flex>(tensor(&xs), tensor(&gs)));
-        let kernel = read(Flex::gelu_exact_backward(tensor(&xs), tensor(&gs)));
-        for ((x, a), b) in xs.iter().zip(&in_ops).zip(&kernel) {
-            assert!(
-                (a - b).abs() <= 1e-6,
-                "gelu'({x}): {a} in operations, {b} by the kernel"
-            );
-        }
-    }
 
     /// The variant a CPU does not take is tested here: both against each other (the integration
     /// test holds the one taken against f64).

@@ -10,5 +10,7 @@
 //! [`crate::flow_attention::cpu`]).
 
 pub mod affine;
+#[cfg(feature = "cube")]
+pub(crate) mod cube;
 pub mod gelu;
 pub mod product;

@@ -16,46 +16,14 @@
 
 use burn::backend::TensorMetadata;
 use burn::backend::cubecl::dtype_to_storage_type;
-use burn::tensor::Shape;
 use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl;
 use burn_cubecl::cubecl::prelude::*;
 use burn_cubecl::kernel::into_contiguous;
-use burn_cubecl::ops::numeric::empty_device_contiguous_dtype;
 use burn_cubecl::tensor::CubeTensor;
 
 use super::{Activation, LayerNormOps, RowNorm, RowNormOps, dims};
-
-/// `f(v)`.
-#[cube]
-fn activate<F: Float>(v: F, #[comptime] f: Activation) -> F {
-    if comptime!(f == Activation::Relu) {
-        F::max(v, F::new(0.0))
-    } else if comptime!(f == Activation::Gelu) {
-        v * F::new(0.5) * (F::new(1.0) + F::erf(v * F::new(std::f32::consts::FRAC_1_SQRT_2)))
-    } else if comptime!(f == Activation::Sigmoid) {
-        F::new(1.0) / (F::new(1.0) + F::exp(F::new(0.0) - v))
-    } else {
-        v
-    }
-}
-
-/// `f'(v)`; ReLU's is 0 at 0, as burn's.
-#[cube]
-fn derivative<F: Float>(v: F, #[comptime] f: Activation) -> F {
-    if comptime!(f == Activation::Relu) {
-        select(v > F::new(0.0), F::new(1.0), F::new(0.0))
-    } else if comptime!(f == Activation::Gelu) {
-        let cdf = F::new(0.5) * (F::new(1.0) + F::erf(v * F::new(std::f32::consts::FRAC_1_SQRT_2)));
-        let pdf = F::exp(F::new(-0.5) * v * v) * F::new(0.398_942_3);
-        cdf + v * pdf
-    } else if comptime!(f == Activation::Sigmoid) {
-        let s = F::new(1.0) / (F::new(1.0) + F::exp(F::new(0.0) - v));
-        s * (F::new(1.0) - s)
-    } else {
-        F::new(1.0)
-    }
-}
+use crate::kernels::cube::{activate, derivative, empty_like, launch};
 
 /// Each group's mean and sum of squared deviations, `[B, G, C]`, of `x: [B, G, M, C]`.
 #[cube(launch)]
@@ -533,30 +501,6 @@ fn constants(norm: RowNorm, rows: usize) -> ConstantsLaunch {
         norm.momentum as f32,
         (rows as f64 / (rows.max(2) - 1) as f64) as f32,
     )
-}
-
-/// A new contiguous tensor of `shape` with `like`'s dtype on its device: the kernels index their
-/// outputs as contiguous, and CUDA's default allocation pads rows whose width is not aligned
-/// (cubecl's pitched layout; over wgpu every tensor is contiguous).
-fn empty_like(like: &CubeTensor, shape: &[usize]) -> CubeTensor {
-    empty_device_contiguous_dtype(
-        like.client.clone(),
-        like.device.clone(),
-        Shape::from(shape.to_vec()),
-        like.dtype,
-    )
-}
-
-/// Launches a kernel with one thread per each of `units` on `like`'s client, with its dtype.
-fn launch(
-    like: &CubeTensor,
-    units: usize,
-    kernel: impl FnOnce(&cubecl::client::Client, CubeCount, CubeDim, ElemType),
-) {
-    let client = &like.client;
-    let dim = CubeDim::new(client, units);
-    let count = cubecl::calculate_cube_count_elemwise(client, units, dim);
-    kernel(client, count, dim, dtype_to_storage_type(like.dtype));
 }
 
 /// The layer norm's kernels over whole rows: `LANES` threads to a row, `ROWS` rows to a cube.
