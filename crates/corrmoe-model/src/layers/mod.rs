@@ -75,19 +75,15 @@ impl BatchNorm {
 
     /// `then` of [`Self::forward`]: on the GPU backends one operation in training.
     pub fn forward_then<const D: usize>(&self, x: Tensor<D>, then: Activation) -> Tensor<D> {
-        let dims = x.dims();
-        let c = dims[D - 1];
-        let rows = x.shape().num_elements() / c;
+        let rows = x.shape().num_elements() / x.dims()[D - 1];
         let g = rows::groups(rows, &x.device());
-        let x = x.reshape([1, g, rows / g, c]);
-        self.over_rows(x, None, then).reshape(dims)
+        self.over_rows(x, None, then, g)
     }
 
     /// [`Self::forward`] of `x: [G, M, C]`, the rows in `G` groups (`crate::rows`).
     pub fn forward_in_groups(&self, x: Tensor<3>) -> Tensor<3> {
-        let [g, m, c] = x.dims();
-        self.over_rows(x.reshape([1, g, m, c]), None, Activation::Identity)
-            .reshape([g, m, c])
+        let g = x.dims()[0];
+        self.over_rows(x, None, Activation::Identity, g)
     }
 
     /// The same over the channels of axis 1 of `[B, C, L]`, without a transposed copy: burn-cubecl
@@ -130,21 +126,26 @@ impl BatchNorm {
         eps: f64,
         then: Activation,
     ) -> Tensor<3> {
-        let [b, l, c] = x.dims();
-        let g = rows::groups(l, &x.device());
-        self.over_rows(x.reshape([b, g, l / g, c]), Some(eps), then)
-            .reshape([b, l, c])
+        let g = rows::groups(x.dims()[1], &x.device());
+        self.over_rows(x, Some(eps), then, g)
     }
 
     /// [`Self::forward_instance_normed`] of `x: [B, G, M, C]`, each sample's `L` entries in `G`
     /// groups (`crate::rows`).
     pub fn instance_normed_in_groups(&self, x: Tensor<4>, eps: f64) -> Tensor<4> {
-        self.over_rows(x, Some(eps), Activation::Identity)
+        let g = x.dims()[1];
+        self.over_rows(x, Some(eps), Activation::Identity, g)
     }
 
-    /// `then` of the batch norm (`instance_eps: None`; `x: [1, G, M, C]`) or the batch norm of
-    /// the instance norm of `x: [B, G, M, C]`.
-    fn over_rows(&self, x: Tensor<4>, instance_eps: Option<f64>, then: Activation) -> Tensor<4> {
+    /// `then` of the batch norm (`instance_eps: None`) or the batch norm of the instance norm
+    /// (each sample's rows, `x: [B, .., C]`), the rows (a sample's) in `groups` groups.
+    fn over_rows<const D: usize>(
+        &self,
+        x: Tensor<D>,
+        instance_eps: Option<f64>,
+        then: Activation,
+        groups: usize,
+    ) -> Tensor<D> {
         if self.uses_batch_stats(&x) {
             // the flex backend's GELU is a kernel of its own (crate::gelu): applied apart there
             let (inside, after) = match x.device().without_autodiff() == Device::flex() {
@@ -153,6 +154,7 @@ impl BatchNorm {
             };
             let norm = norm_ops::RowNorm {
                 instance_eps,
+                groups,
                 eps: self.eps,
                 momentum: self.momentum,
                 then: inside,
@@ -163,7 +165,11 @@ impl BatchNorm {
             self.commit(running);
             return after.apply(y);
         }
-        let [b, g, _, c] = x.dims();
+        let dims = x.dims();
+        let c = dims[D - 1];
+        let b = instance_eps.map_or(1, |_| dims[0]);
+        let (g, rows) = (groups, x.shape().num_elements() / (b * c));
+        let x = x.reshape([b, g, rows / g, c]);
         let (bn_mean, bn_var) = self.running(&x.device());
         let gain = self.gamma.val() / (bn_var + self.eps).sqrt(); // [C]
         let shift = self.beta.val() - bn_mean * gain.clone();
@@ -180,7 +186,7 @@ impl BatchNorm {
                 centred * scale + shift
             }
         };
-        then.apply(y)
+        then.apply(y).reshape(dims)
     }
 
     fn uses_batch_stats<const D: usize>(&self, x: &Tensor<D>) -> bool {
@@ -224,12 +230,9 @@ impl LayerNorm {
     }
 
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let dims = x.dims();
-        let c = dims[D - 1];
-        let rows = x.shape().num_elements() / c;
+        let rows = x.shape().num_elements() / x.dims()[D - 1];
         let g = rows::groups(rows, &x.device());
-        let x = x.reshape([g, rows / g, c]);
-        norm_ops::layer_norm(x, self.gamma.val(), self.beta.val(), self.eps).reshape(dims)
+        norm_ops::layer_norm(x, self.gamma.val(), self.beta.val(), self.eps, g)
     }
 }
 

@@ -62,25 +62,34 @@ pub fn batch_norm_axis1(
     )
 }
 
-/// Layer norm over the channels of `x: [G, M, C]` (rows in groups): [`NormOps::layer_norm`].
-pub fn layer_norm(x: Tensor<3>, gamma: Tensor<1>, beta: Tensor<1>, eps: f64) -> Tensor<3> {
+/// Layer norm over the channels of `x: [.., C]`, its rows in `groups` groups:
+/// [`NormOps::layer_norm`].
+pub fn layer_norm<const D: usize>(
+    x: Tensor<D>,
+    gamma: Tensor<1>,
+    beta: Tensor<1>,
+    eps: f64,
+    groups: usize,
+) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as NormOps>::layer_norm(
         x.into_dispatch(),
         gamma.into_dispatch(),
         beta.into_dispatch(),
         eps,
+        groups,
     ))
 }
 
-/// `norm` of `x: [B, G, M, C]` with batch statistics, and the running mean and variance `[C]`
-/// updated with them (without gradient): [`NormOps::row_norm`].
-pub fn row_norm(
-    x: Tensor<4>,
+/// `norm` of `x: [B, .., C]` (the instance norm's samples first) or `[.., C]` with batch
+/// statistics, and the running mean and variance `[C]` updated with them (without gradient):
+/// [`NormOps::row_norm`].
+pub fn row_norm<const D: usize>(
+    x: Tensor<D>,
     gamma: Tensor<1>,
     beta: Tensor<1>,
     running: [Tensor<1>; 2],
     norm: RowNorm,
-) -> (Tensor<4>, [Tensor<1>; 2]) {
+) -> (Tensor<D>, [Tensor<1>; 2]) {
     let [mean, var] = running.map(Tensor::into_dispatch);
     let (y, mean, var) = <Dispatch as NormOps>::row_norm(
         x.into_dispatch(),
@@ -110,19 +119,20 @@ pub trait NormOps: Backend {
         (f.y, f.mean, f.var)
     }
 
-    /// Layer norm over the channels of `x: [G, M, C]` (its rows in `G` groups), `gamma` and
+    /// Layer norm over the channels of `x: [.., C]` (its rows in `groups` groups), `gamma` and
     /// `beta: [C]`.
     fn layer_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
+        groups: usize,
     ) -> FloatTensor<Self> {
-        layer_composed::<Self>(x, gamma, beta, eps).0
+        layer_composed::<Self>(x, gamma, beta, eps, groups).0
     }
 
-    /// `norm` of `x: [B, G, M, C]` (each sample's rows in `G` groups of `M`), `gamma`, `beta` and
-    /// the running estimates `[C]`: the output and the updated estimates (no gradient).
+    /// `norm` of `x` ([`RowNorm`] says how its rows are grouped), `gamma`, `beta` and the
+    /// running estimates `[C]`: the output and the updated estimates (no gradient).
     fn row_norm(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
@@ -141,13 +151,18 @@ impl NormOps for Flex {}
 #[cfg(feature = "cube")]
 impl NormOps for burn::backend::Cube {}
 
-/// A norm over the rows of `x: [B, G, M, C]` (each sample's `G M` rows in `G` groups), the
-/// activation after it, and how its running estimates follow the batch's.
+/// A norm over the rows of `x: [B, .., C]` (the instance norm's) or `[.., C]` (the batch norm's),
+/// the activation after it, and how its running estimates follow the batch's.
+///
+/// Inside the operation `x` is seen as `[B, G, M, C]`: each sample's rows in `groups` groups of
+/// `M` (`B` is 1 for the batch norm), so that callers record no reshapes around it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RowNorm {
     /// `Some(eps)`: the instance norm over each sample's rows (no affine parameters) before the
-    /// batch norm; `None`: the batch norm alone, over all rows (`B` is 1).
+    /// batch norm; `None`: the batch norm alone, over all rows.
     pub instance_eps: Option<f64>,
+    /// The groups a sample's rows are summed in (`crate::rows`); they divide its rows.
+    pub groups: usize,
     pub eps: f64,
     /// The running estimates' step towards the batch's (unbiased) statistics.
     pub momentum: f64,
@@ -157,6 +172,40 @@ pub struct RowNorm {
 }
 
 impl RowNorm {
+    /// `[B, G, M, C]`, the shape `x` is seen as (its rows in groups).
+    fn grouped_dims(self, shape: &Shape) -> [usize; 4] {
+        let dims = shape.num_dims();
+        assert!(dims >= 2, "a norm's input of {shape:?}");
+        let c = shape[dims - 1];
+        let b = match self.instance_eps {
+            Some(_) => shape[0],
+            None => 1,
+        };
+        let rows = shape.num_elements() / (b * c);
+        let g = self.groups;
+        assert!(
+            g > 0 && rows % g == 0,
+            "a norm over {rows} rows in {g} groups"
+        );
+        [b, g, rows / g, c]
+    }
+
+    /// `x` as `[B, G, M, C]`.
+    fn grouped<B: Backend>(self, x: FloatTensor<B>) -> FloatTensor<B> {
+        let dims = self.grouped_dims(&x.shape());
+        B::float_reshape(x, Shape::new(dims))
+    }
+
+    /// A statistic per sample and channel, `[B, 1, 1, C]`, as a fusion operation's output.
+    #[cfg(feature = "cube")]
+    fn statistic_spec(
+        self,
+        x: &burn::backend::fusion::custom::TensorSpec,
+    ) -> burn::backend::fusion::custom::TensorSpec {
+        let [b, _, _, c] = self.grouped_dims(&x.shape);
+        burn::backend::fusion::custom::TensorSpec::new(Shape::new([b, 1, 1, c]), x.dtype)
+    }
+
     /// The running estimates moved towards the batch mean (`None`: zero) and biased variance
     /// `[C]` over `rows` rows (the variance unbiased, as PyTorch does).
     fn track<B: Backend>(
@@ -184,14 +233,14 @@ impl RowNorm {
 /// `b` the factors of `x` before the activation (`a x + b`, `[B, 1, 1, C]`).
 #[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
 pub trait RowNormOps: Backend {
-    /// `norm` of `x: [B, G, M, C]` with `gamma`, `beta` and the running estimates `[C]`:
-    /// `(y, mean, var, a, b, running_mean, running_var)`.
-    #[fusion(meta = |x, gamma, _beta, _rm, _rv, _norm| (
+    /// `norm` of `x` with `gamma`, `beta` and the running estimates `[C]`: `(y, mean, var, a,
+    /// b, running_mean, running_var)`, the statistics and factors `[B, 1, 1, C]`.
+    #[fusion(meta = |x, gamma, _beta, _rm, _rv, norm| (
         x.clone(),
-        reduced_spec(x, &[1, 2]),
-        reduced_spec(x, &[1, 2]),
-        reduced_spec(x, &[1, 2]),
-        reduced_spec(x, &[1, 2]),
+        norm.statistic_spec(x),
+        norm.statistic_spec(x),
+        norm.statistic_spec(x),
+        norm.statistic_spec(x),
         gamma.clone(),
         gamma.clone(),
     ))]
@@ -240,17 +289,13 @@ pub trait RowNormOps: Backend {
 
 impl RowNormOps for Flex {}
 
-/// A statistic of `x` as a fusion operation's output: `x` reduced over `axes` (kept as size 1), as
-/// `[B, 1, 1, C]` per sample of `[B, G, M, C]` or `[G, M, 1]` per row of `[G, M, C]`.
+/// A statistic per row of `x: [.., C]` as a fusion operation's output, `[.., 1]`.
 #[cfg(feature = "cube")]
-fn reduced_spec(
+fn row_spec(
     x: &burn::backend::fusion::custom::TensorSpec,
-    axes: &[usize],
 ) -> burn::backend::fusion::custom::TensorSpec {
     let mut dims = x.shape.clone();
-    for &axis in axes {
-        dims[axis] = 1;
-    }
+    *dims.last_mut().expect("a layer norm's input has channels") = 1;
     burn::backend::fusion::custom::TensorSpec::new(dims, x.dtype)
 }
 
@@ -276,6 +321,8 @@ fn rows_composed<B: Backend>(
         Activation::Identity,
         "a norm's burn operations take no activation"
     );
+    let shape = x.shape();
+    let x = norm.grouped::<B>(x);
     let [b, g, m, c] = dims::<B, 4>(&x);
     let per_channel = Shape::new([1, 1, 1, c]);
     let channels = Shape::new([c]);
@@ -318,7 +365,7 @@ fn rows_composed<B: Backend>(
     let [running_mean, running_var] =
         norm.track::<B>([running_mean, running_var], batch, b * g * m);
     Rows {
-        y,
+        y: B::float_reshape(y, shape),
         saved: RowsSaved {
             x,
             mean,
@@ -348,6 +395,8 @@ fn rows_backward_composed<B: Backend>(
         Activation::Identity,
         "a norm's burn operations take no activation"
     );
+    let shape = x.shape();
+    let [x, dy] = [x, dy].map(|t| norm.grouped::<B>(t));
     let [b, g, m, c] = dims::<B, 4>(&x);
     let entries = (g * m) as f64;
     let gamma = B::float_reshape(gamma, Shape::new([1, 1, 1, c]));
@@ -391,7 +440,7 @@ fn rows_backward_composed<B: Backend>(
     };
     let per_channel = Shape::new([c]);
     (
-        dx,
+        B::float_reshape(dx, shape),
         B::float_reshape(d_gamma, per_channel.clone()),
         B::float_reshape(d_beta, per_channel),
     )
@@ -499,41 +548,55 @@ impl<B: Backend> Gradient<B> for Axis1Saved<B> {
     }
 }
 
-/// The layer norm in training, forward and backward, on the backends under autodiff: `x: [G, M,
-/// C]` (the rows in groups, for the parameters' gradients), `mean` and `rstd` (`1 / sqrt(var +
-/// eps)`) per row, `[G, M, 1]`.
+/// The layer norm in training, forward and backward, on the backends under autodiff: `x: [.., C]`
+/// with its rows in `groups` groups (for the parameters' gradients), `mean` and `rstd` (`1 /
+/// sqrt(var + eps)`) per row, `[.., 1]`.
 #[backend_extension(Flex, Cube: cfg(feature = "cube"), Fusion: cfg(feature = "cube"))]
 pub trait LayerNormOps: Backend {
     /// `(y, mean, rstd)`.
-    #[fusion(meta = |x, _gamma, _beta, _eps| (
-        x.clone(),
-        reduced_spec(x, &[2]),
-        reduced_spec(x, &[2]),
-    ))]
+    #[fusion(meta = |x, _gamma, _beta, _eps, _groups| (x.clone(), row_spec(x), row_spec(x)))]
     fn layer_norm_rows(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
+        groups: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        layer_composed::<Self>(x, gamma, beta, eps)
+        layer_composed::<Self>(x, gamma, beta, eps, groups)
     }
 
     /// The gradients of `x`, `gamma` and `beta` for the output's gradient `dy`: with `g = γ dy`,
     /// `dx = rstd (g - mean g - x̂ mean(g x̂))` over each row's channels.
-    #[fusion(meta = |_x, _mean, _rstd, gamma, dy| (dy.clone(), gamma.clone(), gamma.clone()))]
+    #[fusion(meta = |_x, _mean, _rstd, gamma, dy, _groups| (
+        dy.clone(),
+        gamma.clone(),
+        gamma.clone(),
+    ))]
     fn layer_norm_backward(
         x: FloatTensor<Self>,
         mean: FloatTensor<Self>,
         rstd: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         dy: FloatTensor<Self>,
+        groups: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        layer_backward_composed::<Self>(x, mean, rstd, gamma, dy)
+        layer_backward_composed::<Self>(x, mean, rstd, gamma, dy, groups)
     }
 }
 
 impl LayerNormOps for Flex {}
+
+/// `x: [.., C]` as `[G, M, C]`, its rows in `groups` groups.
+fn in_row_groups<B: Backend>(x: FloatTensor<B>, groups: usize) -> FloatTensor<B> {
+    let shape = x.shape();
+    let c = shape[shape.num_dims() - 1];
+    let rows = shape.num_elements() / c;
+    assert!(
+        groups > 0 && rows % groups == 0,
+        "a layer norm over {rows} rows in {groups} groups"
+    );
+    B::float_reshape(x, Shape::new([groups, rows / groups, c]))
+}
 
 /// The layer norm's forward in burn's operations (the flex backend's).
 fn layer_composed<B: Backend>(
@@ -541,7 +604,10 @@ fn layer_composed<B: Backend>(
     gamma: FloatTensor<B>,
     beta: FloatTensor<B>,
     eps: f64,
+    groups: usize,
 ) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let shape = x.shape();
+    let x = in_row_groups::<B>(x, groups);
     let c = dims::<B, 3>(&x)[2];
     let mean = B::float_mean_dim(x.clone(), 2);
     let centred = B::float_sub(x, mean.clone());
@@ -557,7 +623,14 @@ fn layer_composed<B: Backend>(
         ),
         B::float_reshape(beta, channels),
     );
-    (y, mean, rstd)
+    let mut stats: Vec<usize> = (0..shape.num_dims()).map(|i| shape[i]).collect();
+    stats[shape.num_dims() - 1] = 1;
+    let stats = Shape::from(stats);
+    (
+        B::float_reshape(y, shape),
+        B::float_reshape(mean, stats.clone()),
+        B::float_reshape(rstd, stats),
+    )
 }
 
 /// The layer norm's backward in burn's operations: `dβ = Σ dy`, `dγ = Σ dy x̂` over all rows (a
@@ -568,7 +641,10 @@ fn layer_backward_composed<B: Backend>(
     rstd: FloatTensor<B>,
     gamma: FloatTensor<B>,
     dy: FloatTensor<B>,
+    groups: usize,
 ) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
+    let shape = x.shape();
+    let [x, mean, rstd, dy] = [x, mean, rstd, dy].map(|t| in_row_groups::<B>(t, groups));
     let c = dims::<B, 3>(&x)[2];
     let normed = B::float_mul(B::float_sub(x, mean), rstd.clone());
     let sum_rows =
@@ -579,22 +655,29 @@ fn layer_backward_composed<B: Backend>(
     let m1 = B::float_mean_dim(g.clone(), 2);
     let m2 = B::float_mean_dim(B::float_mul(g.clone(), normed.clone()), 2);
     let inner = B::float_sub(B::float_sub(g, m1), B::float_mul(normed, m2));
-    (B::float_mul(inner, rstd), d_gamma, d_beta)
+    (
+        B::float_reshape(B::float_mul(inner, rstd), shape),
+        d_gamma,
+        d_beta,
+    )
 }
 
-/// What the layer norm keeps for its backward: its input, its statistics per row and `γ`.
+/// What the layer norm keeps for its backward: its input, its statistics per row, `γ` and the
+/// groups of its rows.
 #[derive(Debug, Clone)]
 struct LayerSaved<B: Backend> {
     x: FloatTensor<B>,
     mean: FloatTensor<B>,
     rstd: FloatTensor<B>,
     gamma: FloatTensor<B>,
+    groups: usize,
 }
 
 impl<B: LayerNormOps> Gradient<B> for LayerSaved<B> {
     fn backward(self, dy: FloatTensor<B>) -> [FloatTensor<B>; 3] {
+        let s = self;
         let (dx, d_gamma, d_beta) =
-            B::layer_norm_backward(self.x, self.mean, self.rstd, self.gamma, dy);
+            B::layer_norm_backward(s.x, s.mean, s.rstd, s.gamma, dy, s.groups);
         [dx, d_gamma, d_beta]
     }
 }
@@ -657,14 +740,16 @@ impl<B: RowNormOps + LayerNormOps, C: CheckpointStrategy> NormOps for Autodiff<B
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         eps: f64,
+        groups: usize,
     ) -> FloatTensor<Self> {
         tracked::<B, C, _, _>([x, gamma, beta], |[x, gamma, beta]| {
-            let (y, mean, rstd) = B::layer_norm_rows(x.clone(), gamma.clone(), beta, eps);
+            let (y, mean, rstd) = B::layer_norm_rows(x.clone(), gamma.clone(), beta, eps, groups);
             let saved = LayerSaved {
                 x,
                 mean,
                 rstd,
                 gamma,
+                groups,
             };
             (y, Saved::Layer(saved), ())
         })

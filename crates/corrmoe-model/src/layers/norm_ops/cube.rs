@@ -16,6 +16,7 @@
 
 use burn::backend::TensorMetadata;
 use burn::backend::cubecl::dtype_to_storage_type;
+use burn::backend::ops::FloatTensorOps;
 use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl;
 use burn_cubecl::cubecl::prelude::*;
@@ -329,8 +330,10 @@ impl RowNormOps for CubeBackend {
         CubeTensor,
         CubeTensor,
     ) {
+        let shape = x.shape();
         let [x, gamma, beta, running_mean, running_var] =
             [x, gamma, beta, running_mean, running_var].map(into_contiguous);
+        let x = norm.grouped::<Self>(x);
         let [b, g, m, c] = dims::<Self, 4>(&x);
         let new = |shape: &[usize]| empty_like(&x, shape);
         let (group_mean, group_m2) = (new(&[b, g, c]), new(&[b, g, c]));
@@ -395,6 +398,7 @@ impl RowNormOps for CubeBackend {
                 dtype,
             )
         });
+        let y = Self::float_reshape(y, shape);
         (y, mean, var, scale, shift, new_mean, new_var)
     }
 
@@ -408,7 +412,9 @@ impl RowNormOps for CubeBackend {
         dy: CubeTensor,
         norm: RowNorm,
     ) -> (CubeTensor, CubeTensor, CubeTensor) {
+        let shape = x.shape();
         let [x, dy, gamma] = [x, dy, gamma].map(into_contiguous);
+        let [x, dy] = [x, dy].map(|t| norm.grouped::<Self>(t));
         let [b, g, m, c] = dims::<Self, 4>(&x);
         assert_eq!(
             dy.shape(),
@@ -489,7 +495,7 @@ impl RowNormOps for CubeBackend {
                 dtype,
             )
         });
-        (dx, d_gamma, d_beta)
+        (Self::float_reshape(dx, shape), d_gamma, d_beta)
     }
 }
 
@@ -680,11 +686,15 @@ impl LayerNormOps for CubeBackend {
         gamma: CubeTensor,
         beta: CubeTensor,
         eps: f64,
+        _groups: usize,
     ) -> (CubeTensor, CubeTensor, CubeTensor) {
         let [x, gamma, beta] = [x, gamma, beta].map(into_contiguous);
-        let [g, m, c] = dims::<Self, 3>(&x);
-        let (mean, rstd) = (empty_like(&x, &[g, m, 1]), empty_like(&x, &[g, m, 1]));
-        launch_rows(&x, g * m, |client, count, dim, dtype| {
+        let shape = x.shape();
+        let rows = shape.num_elements() / gamma.shape().num_elements();
+        let mut stats: Vec<usize> = (0..shape.num_dims()).map(|i| shape[i]).collect();
+        stats[shape.num_dims() - 1] = 1;
+        let (mean, rstd) = (empty_like(&x, &stats), empty_like(&x, &stats));
+        launch_rows(&x, rows, |client, count, dim, dtype| {
             row_moments::launch(
                 client,
                 count,
@@ -696,8 +706,8 @@ impl LayerNormOps for CubeBackend {
                 dtype,
             )
         });
-        let y = empty_like(&x, &[g, m, c]);
-        launch(&x, g * m * c, |client, count, dim, dtype| {
+        let y = empty_like(&x, &shape);
+        launch(&x, shape.num_elements(), |client, count, dim, dtype| {
             layer_scale_shift::launch(
                 client,
                 count,
@@ -720,8 +730,11 @@ impl LayerNormOps for CubeBackend {
         rstd: CubeTensor,
         gamma: CubeTensor,
         dy: CubeTensor,
+        groups: usize,
     ) -> (CubeTensor, CubeTensor, CubeTensor) {
+        let shape = x.shape();
         let [x, dy, gamma] = [x, dy, gamma].map(into_contiguous);
+        let [x, dy] = [x, dy].map(|t| super::in_row_groups::<Self>(t, groups));
         let [g, m, c] = dims::<Self, 3>(&x);
         let (m1, m2) = (empty_like(&x, &[g, m, 1]), empty_like(&x, &[g, m, 1]));
         launch_rows(&x, g * m, |client, count, dim, dtype| {
@@ -784,7 +797,7 @@ impl LayerNormOps for CubeBackend {
                 dtype,
             )
         });
-        (dx, d_gamma, d_beta)
+        (Self::float_reshape(dx, shape), d_gamma, d_beta)
     }
 }
 
