@@ -625,7 +625,8 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
     assert!(ops > 1000, "{ops} operations per step in\n{text}");
     assert!(first.contains("ms main thread"), "{first}");
     assert!(first.contains("ms fusion's server"), "{first}");
-    // --blocks: the kinds of block fusion's server spent the most time in, products among them
+    // --blocks: the kinds of block fusion's server spent the most time in, the operations of
+    // corrmoe's own (linear layers, norms, flow attention: `Custom`) among them
     let table = text
         .split_once("fusion's blocks by kind")
         .unwrap_or_else(|| panic!("no table of blocks in\n{text}"))
@@ -638,7 +639,7 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
         .collect();
     assert!(rows.len() == 8, "{rows:?}");
     assert!(
-        rows.iter().any(|r| r.ends_with("| Float.Matmul |")),
+        rows.iter().any(|r| r.ends_with("| Custom |")),
         "{rows:?}"
     );
 }
