@@ -2,8 +2,8 @@
 //! from inside one fusion operation forward and one backward.
 //!
 //! The tensors are seen as `[B, N, H, dh]` (sample, token, head, channel) and read through their
-//! strides, so that a product's `[B, H, N, dh]` output enters as a view. Per token and head one
-//! thread sums the head's `dh` channels (`sink_in`, `src_out`, the conserved flows); the sums over
+//! strides, so that a product's `[B, H, N, dh]` output enters as a view. Per token and head 32
+//! threads sum the head's `dh` channels (`sink_in`, `src_out`, the conserved flows); the sums over
 //! a sample's tokens are one thread per group of tokens and channel, then one per channel over the
 //! groups (as [`crate::rows`] splits them); `kv = kᵀ diag(comp) v` and `q kv` are products of
 //! head-major copies the kernels write. The backward recomputes the forward, as the CPU kernel
@@ -19,7 +19,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 
 use super::{FlowBackward, FlowOps};
-use crate::kernels::cube::{empty_like, launch};
+use crate::kernels::cube::{LANES, ROWS, empty_like, launch, launch_rows};
 use crate::kernels::product::ProductOps;
 
 type B = CubeBackend;
@@ -116,7 +116,9 @@ fn group_totals<F: Float>(parts: &Tensor<F>, out: &mut Tensor<F>, #[define(F)] _
 
 /// Per token and head `r = Σ (x + shift)(y + shift)` over the head's channels, then `then`:
 /// `out: [B, N, H]`, of `x: [B, N, H, dh]` and `y` the token's (`[B, N, H, dh]`) or, with
-/// `per_sample`, its sample's (`[B, H, dh]`).
+/// `per_sample`, its sample's (`[B, H, dh]`). A row's [`LANES`] threads take every `LANES`-th
+/// channel (neighbouring threads read neighbouring addresses) and its first thread adds up their
+/// sums.
 #[cube(launch)]
 fn head_dots<F: Float>(
     x: &Tensor<F>,
@@ -127,29 +129,43 @@ fn head_dots<F: Float>(
     #[comptime] then: Then,
     #[define(F)] _dtype: ElemType,
 ) {
-    if ABSOLUTE_POS >= out.len() {
-        terminate!();
-    }
     let (n, h, dh) = (x.shape(1), x.shape(2), x.shape(3));
-    let head = ABSOLUTE_POS % h;
-    let i = (ABSOLUTE_POS / h) % n;
-    let b = ABSOLUTE_POS / (h * n);
+    let lane = UNIT_POS_X as usize;
+    let slot = UNIT_POS_Y as usize * LANES;
+    let row = CUBE_POS * ROWS + UNIT_POS_Y as usize;
+    let mut sums = Shared::<[F]>::new_slice(LANES * ROWS);
     let s = F::cast_from(shift);
     let mut r = F::new(0.0);
-    for c in 0..dh {
-        let other = if per_sample {
-            y[at3::<F>(y, b, head, c)]
-        } else {
-            y[at4::<F>(y, b, i, head, c)]
-        };
-        r += (x[at4::<F>(x, b, i, head, c)] + s) * (other + s);
+    if row < out.len() {
+        let head = row % h;
+        let i = (row / h) % n;
+        let b = row / (h * n);
+        for k in 0..dh.div_ceil(LANES) {
+            let c = k * LANES + lane;
+            if c < dh {
+                let other = if per_sample {
+                    y[at3::<F>(y, b, head, c)]
+                } else {
+                    y[at4::<F>(y, b, i, head, c)]
+                };
+                r += (x[at4::<F>(x, b, i, head, c)] + s) * (other + s);
+            }
+        }
     }
-    if comptime!(then == Then::Recip) {
-        r = F::new(1.0) / r;
-    } else if comptime!(then == Then::Sigmoid) {
-        r = F::new(1.0) / (F::new(1.0) + F::exp(F::new(0.0) - r));
+    sums[slot + lane] = r;
+    sync_cube();
+    if lane == 0 && row < out.len() {
+        let mut total = F::new(0.0);
+        for l in 0..LANES {
+            total += sums[slot + l];
+        }
+        if comptime!(then == Then::Recip) {
+            total = F::new(1.0) / total;
+        } else if comptime!(then == Then::Sigmoid) {
+            total = F::new(1.0) / (F::new(1.0) + F::exp(F::new(0.0) - total));
+        }
+        out[row] = total;
     }
-    out[ABSOLUTE_POS] = r;
 }
 
 /// `x w` per token and head, of `x: [B, N, H, dh]` and `w: [B, N, H]`, into `out`: `[B, H, N,
@@ -365,7 +381,7 @@ impl Heads {
     fn dots(&self, x: &CubeTensor, y: &CubeTensor, shift: f32, then: Then) -> CubeTensor {
         let out = empty_like(x, &[self.b, self.n, self.h]);
         let per_sample = y.shape().num_dims() == 3;
-        launch(
+        launch_rows(
             x,
             out.shape().num_elements(),
             |client, count, dim, dtype| {

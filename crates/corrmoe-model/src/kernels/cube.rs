@@ -34,6 +34,23 @@ pub(crate) fn launch(
     kernel(client, count, dim, dtype_to_storage_type(like.dtype));
 }
 
+/// The kernels over whole rows (the layer norm's, flow attention's sums over a head's channels):
+/// `LANES` threads to a row, `ROWS` rows to a cube.
+pub(crate) const LANES: usize = 32;
+pub(crate) const ROWS: usize = 8;
+
+/// Launches a kernel over `rows` whole rows ([`LANES`] threads each, [`ROWS`] to a cube).
+pub(crate) fn launch_rows(
+    like: &CubeTensor,
+    rows: usize,
+    kernel: impl FnOnce(&cubecl::client::Client, CubeCount, CubeDim, ElemType),
+) {
+    let client = &like.client;
+    let dim = CubeDim::new_2d(LANES as u32, ROWS as u32);
+    let count = cubecl::calculate_cube_count_elemwise(client, rows * LANES, dim);
+    kernel(client, count, dim, dtype_to_storage_type(like.dtype));
+}
+
 /// `f(v)`.
 #[cube]
 pub(crate) fn activate<F: Float>(v: F, #[comptime] f: Activation) -> F {

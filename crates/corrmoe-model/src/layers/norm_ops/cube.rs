@@ -15,7 +15,6 @@
 //! parameters' gradients are summed over each group's rows, then over the groups.
 
 use burn::backend::TensorMetadata;
-use burn::backend::cubecl::dtype_to_storage_type;
 use burn::backend::ops::FloatTensorOps;
 use burn_cubecl::CubeBackend;
 use burn_cubecl::cubecl;
@@ -24,7 +23,7 @@ use burn_cubecl::kernel::into_contiguous;
 use burn_cubecl::tensor::CubeTensor;
 
 use super::{Activation, LayerNormOps, RowNorm, RowNormOps, dims};
-use crate::kernels::cube::{activate, derivative, empty_like, launch};
+use crate::kernels::cube::{LANES, ROWS, activate, derivative, empty_like, launch, launch_rows};
 
 /// Each group's mean and sum of squared deviations, `[B, G, C]`, of `x: [B, G, M, C]`.
 #[cube(launch)]
@@ -509,10 +508,6 @@ fn constants(norm: RowNorm, rows: usize) -> ConstantsLaunch {
     )
 }
 
-/// The layer norm's kernels over whole rows: `LANES` threads to a row, `ROWS` rows to a cube.
-const LANES: usize = 32;
-const ROWS: usize = 8;
-
 /// Each row's mean and `1 / sqrt(var + eps)`, `[R]`, of the rows of `x: [.., C]`: a row's `LANES`
 /// threads sum every `LANES`-th channel about the row's first entry (neighbouring threads read
 /// neighbouring addresses), and its first thread adds up their sums.
@@ -799,16 +794,4 @@ impl LayerNormOps for CubeBackend {
         });
         (Self::float_reshape(dx, shape), d_gamma, d_beta)
     }
-}
-
-/// Launches a kernel over `rows` whole rows ([`LANES`] threads each, [`ROWS`] to a cube).
-fn launch_rows(
-    like: &CubeTensor,
-    rows: usize,
-    kernel: impl FnOnce(&cubecl::client::Client, CubeCount, CubeDim, ElemType),
-) {
-    let client = &like.client;
-    let dim = CubeDim::new_2d(LANES as u32, ROWS as u32);
-    let count = cubecl::calculate_cube_count_elemwise(client, rows * LANES, dim);
-    kernel(client, count, dim, dtype_to_storage_type(like.dtype));
 }
