@@ -638,10 +638,7 @@ fn bench_over_lavapipe_compiles_and_tunes_nothing_after_the_warm_up() {
         .skip(1)
         .collect();
     assert!(rows.len() == 8, "{rows:?}");
-    assert!(
-        rows.iter().any(|r| r.ends_with("| Custom |")),
-        "{rows:?}"
-    );
+    assert!(rows.iter().any(|r| r.ends_with("| Custom |")), "{rows:?}");
 }
 
 /// `bench --products` over lavapipe: one row per routine and product, cubek's default timed on
