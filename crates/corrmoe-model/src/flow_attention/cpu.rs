@@ -6,8 +6,8 @@
 //! N = 1000, D = 256 where the arithmetic is a few million operations. Here each (sample, head)
 //! is one job on rayon's threads over the head's columns gathered into contiguous rows; the
 //! backward recomputes the forward's per-token quantities rather than keeping them.
-//! [`crate::flow_attention::attend`] holds the same formulas in burn's operations (the cubecl
-//! path), and the tests compare the two.
+//! [`crate::flow_attention::attend_in_ops`] holds the same formulas in burn's operations, and the
+//! tests compare the two.
 
 use burn::backend::Flex;
 use burn::backend::flex::FlexTensor;
