@@ -287,7 +287,8 @@ impl Heads {
             heads > 0 && d % heads == 0,
             "flow attention: {d} columns in {heads} heads"
         );
-        // about as many groups as tokens in each, as `rows::split` chooses
+        // about as many groups as tokens in each, as `rows::split` aims for; the last group is
+        // short where ⌊√n⌋ does not divide n
         let m = n.isqrt().max(1);
         Self {
             b,
