@@ -284,7 +284,7 @@ impl Heads {
             panic!("flow attention: [B, N, D] inputs, not {shape:?}");
         };
         assert!(
-            heads > 0 && d % heads == 0,
+            heads > 0 && d.is_multiple_of(heads),
             "flow attention: {d} columns in {heads} heads"
         );
         // about as many groups as tokens in each, as `rows::split` aims for; the last group is

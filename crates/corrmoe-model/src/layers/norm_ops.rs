@@ -184,7 +184,7 @@ impl RowNorm {
         let rows = shape.num_elements() / (b * c);
         let g = self.groups;
         assert!(
-            g > 0 && rows % g == 0,
+            g > 0 && rows.is_multiple_of(g),
             "a norm over {rows} rows in {g} groups"
         );
         [b, g, rows / g, c]
@@ -592,7 +592,7 @@ fn in_row_groups<B: Backend>(x: FloatTensor<B>, groups: usize) -> FloatTensor<B>
     let c = shape[shape.num_dims() - 1];
     let rows = shape.num_elements() / c;
     assert!(
-        groups > 0 && rows % groups == 0,
+        groups > 0 && rows.is_multiple_of(groups),
         "a layer norm over {rows} rows in {groups} groups"
     );
     B::float_reshape(x, Shape::new([groups, rows / groups, c]))
