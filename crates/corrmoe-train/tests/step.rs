@@ -161,6 +161,64 @@ fn adam_on_buckets_takes_burn_s_adam_steps_and_resumes_exactly() {
     assert!(err.to_string().contains("values"), "{err}");
 }
 
+/// Five linear layers in a row: ten parameters.
+#[derive(Module, Debug)]
+struct Layers {
+    layers: Vec<Linear>,
+}
+
+/// The update of ten parameters, sharing a bucket and each in a bucket of its own, takes burn's
+/// Adam steps, on the CPU and over lavapipe.
+#[test]
+fn adam_on_many_parameters_takes_burn_s_adam_steps() {
+    let start = Layers {
+        layers: (0..5)
+            .map(|_| LinearConfig::new(4, 4).init(&Device::flex().autodiff()))
+            .collect(),
+    };
+    let gradient = |model: &Layers, dev: &Device, step: usize| {
+        let x = Tensor::<2>::from_floats([[1.0, -2.0, 0.5, step as f32]], dev);
+        let y = model.layers.iter().fold(x, |x, layer| layer.forward(x));
+        GradientsParams::from_grads(y.powi_scalar(2).sum().backward(), model)
+    };
+    let dev = Device::flex().autodiff();
+    let mut theirs = start.clone();
+    let mut burn_adam = AdamConfig::new().with_epsilon(1e-8).init();
+    for step in 0..3 {
+        let grads = gradient(&theirs, &dev, step);
+        theirs = burn_adam.step(1e-2, theirs, grads);
+    }
+    let want = param_values(&theirs);
+    let ours = |plain: Device, bucket_elems: usize| {
+        let dev = plain.clone().autodiff();
+        let mut model = start.clone().fork(&dev);
+        let buckets = Buckets::new(&model, bucket_elems);
+        let mut adam = Adam::new(1e-8);
+        for step in 0..3 {
+            let flat = buckets.flatten(&mut gradient(&model, &dev, step), &plain);
+            model = buckets.apply(model, adam.step(1e-2, &flat));
+        }
+        param_values(&model)
+    };
+    let mut devices = vec![Device::flex()];
+    #[cfg(feature = "wgpu")]
+    devices.push(Device::wgpu(burn::tensor::DeviceKind::Cpu));
+    for device in devices {
+        for bucket_elems in [7, 1 << 20] {
+            let got = ours(device.clone(), bucket_elems);
+            assert_eq!(got.len(), 10);
+            for ((name, _, a), (_, _, b)) in got.iter().zip(&want) {
+                for (a, b) in a.iter().zip(b) {
+                    assert!(
+                        (a - b).abs() < 1e-5,
+                        "{name} on {device:?}, buckets of {bucket_elems}: {a} vs {b}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 /// The update on the cubecl backends (each parameter's part of its bucket subtracted in one fusion
 /// operation) against the CPU's, over lavapipe: parameters in buckets of their own and sharing one.
 #[cfg(feature = "wgpu")]
