@@ -161,6 +161,25 @@ fn adam_on_buckets_takes_burn_s_adam_steps_and_resumes_exactly() {
     assert!(err.to_string().contains("values"), "{err}");
 }
 
+/// `start` after three of our Adam steps (lr 1e-2, eps 1e-8) in buckets of `bucket_elems`, its
+/// gradients taken on `plain`'s autodiff device.
+fn adam_steps<M: Module + Clone>(
+    start: &M,
+    plain: Device,
+    bucket_elems: usize,
+    gradient: impl Fn(&M, &Device, usize) -> GradientsParams,
+) -> M {
+    let dev = plain.clone().autodiff();
+    let mut model = start.clone().fork(&dev);
+    let buckets = Buckets::new(&model, bucket_elems);
+    let mut adam = Adam::new(1e-8);
+    for step in 0..3 {
+        let flat = buckets.flatten(&mut gradient(&model, &dev, step), &plain);
+        model = buckets.apply(model, adam.step(1e-2, &flat));
+    }
+    model
+}
+
 /// Five linear layers in a row: ten parameters.
 #[derive(Module, Debug)]
 struct Layers {
@@ -189,17 +208,8 @@ fn adam_on_many_parameters_takes_burn_s_adam_steps() {
         theirs = burn_adam.step(1e-2, theirs, grads);
     }
     let want = param_values(&theirs);
-    let ours = |plain: Device, bucket_elems: usize| {
-        let dev = plain.clone().autodiff();
-        let mut model = start.clone().fork(&dev);
-        let buckets = Buckets::new(&model, bucket_elems);
-        let mut adam = Adam::new(1e-8);
-        for step in 0..3 {
-            let flat = buckets.flatten(&mut gradient(&model, &dev, step), &plain);
-            model = buckets.apply(model, adam.step(1e-2, &flat));
-        }
-        param_values(&model)
-    };
+    let ours =
+        |plain, bucket_elems| param_values(&adam_steps(&start, plain, bucket_elems, gradient));
     let mut devices = vec![Device::flex()];
     #[cfg(feature = "wgpu")]
     devices.push(Device::wgpu(burn::tensor::DeviceKind::Cpu));
@@ -225,17 +235,7 @@ fn adam_on_many_parameters_takes_burn_s_adam_steps() {
 #[test]
 fn adam_on_buckets_over_lavapipe_takes_the_cpu_steps() {
     let start = linear(&Device::flex().autodiff());
-    let steps = |plain: Device, bucket_elems: usize| {
-        let dev = plain.clone().autodiff();
-        let mut model = start.clone().fork(&dev);
-        let buckets = Buckets::new(&model, bucket_elems);
-        let mut adam = Adam::new(1e-8);
-        for step in 0..3 {
-            let flat = buckets.flatten(&mut gradient(&model, &dev, step), &plain);
-            model = buckets.apply(model, adam.step(1e-2, &flat));
-        }
-        weights(&model)
-    };
+    let steps = |plain, bucket_elems| weights(&adam_steps(&start, plain, bucket_elems, gradient));
     let gpu = Device::wgpu(burn::tensor::DeviceKind::Cpu);
     for bucket_elems in [7, 1 << 20] {
         let (want, got) = (
