@@ -210,6 +210,7 @@ fn adam_on_many_parameters_takes_burn_s_adam_steps() {
     let want = param_values(&theirs);
     let ours =
         |plain, bucket_elems| param_values(&adam_steps(&start, plain, bucket_elems, gradient));
+    #[cfg_attr(not(feature = "wgpu"), allow(unused_mut))]
     let mut devices = vec![Device::flex()];
     #[cfg(feature = "wgpu")]
     devices.push(Device::wgpu(burn::tensor::DeviceKind::Cpu));
