@@ -3,8 +3,8 @@
 //!
 //! Its core (after the projections) is one operation forward and one backward with kernels of its
 //! own: on the CPU ([`cpu`]) and on the cubecl backends (`cube`), where composed of burn's
-//! operations ([`attend_in_ops`]) a Bi-Fusion layer's attention recorded some 280 operations of a
-//! training step, which burn-fusion's server takes in one by one.
+//! operations ([`attend_in_ops`]) a Bi-Fusion layer's attention core recorded 243 operations of a
+//! training step, which burn-fusion's server takes in one by one (docs/performance.md).
 
 pub mod cpu;
 #[cfg(feature = "cube")]
